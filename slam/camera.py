@@ -1,0 +1,217 @@
+"""Camera and rig models (``CameraModel``, ``StereoCamera``, ``Rig``) and the ``rig.yaml`` format.
+
+``rig.yaml`` (documented in docs/formats.md)::
+
+    datum: {lat: 44.5, lon: 11.3, alt: 50.0}          # optional: WGS84 origin of world
+    antenna: {T_base_antenna: {xyz: [0, 0, 1.2], rpy_deg: [0, 0, 0]}}
+    cameras:
+      cam_front:
+        kind: stereo                                   # stereo | mono | rgbd
+        width: 640, height: 480, fx: 400, fy: 400, cx: 320, cy: 240
+        distortion: [0, 0, 0, 0, 0]                    # OpenCV k1 k2 p1 p2 k3
+        baseline_m: 0.12                               # stereo only
+        T_base_cam: {xyz: [0.4, 0, 0.5], rpy_deg: [-90, 0, -90]}
+
+A transform is ``{matrix: 4x4}``, ``{xyz, quat_xyzw}`` or ``{xyz, rpy_deg}`` (R = Rz Ry Rx).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+import yaml
+
+from slam import se3
+from slam.errors import CalibrationError, FieldgraphError
+from slam.geodesy import Datum
+from slam.trajectory import atomic_write_text
+
+NDArrayF = npt.NDArray[np.float64]
+CameraKind = Literal["stereo", "mono", "rgbd"]
+
+
+@dataclass
+class CameraModel:
+    """Pinhole intrinsics (pixels), OpenCV distortion ``[k1 k2 p1 p2 k3]`` and image size."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: NDArrayF = field(default_factory=lambda: np.zeros(5))
+
+    def __post_init__(self) -> None:
+        self.distortion = np.asarray(self.distortion, dtype=np.float64).reshape(-1)
+        if self.width <= 0 or self.height <= 0:
+            raise CalibrationError(f"camera: width and height must be > 0 pixels, got {self.width}x{self.height}")
+        if self.fx <= 0 or self.fy <= 0:
+            raise CalibrationError(f"camera: fx and fy must be > 0 pixels, got fx={self.fx} fy={self.fy}")
+
+    @property
+    def K(self) -> NDArrayF:
+        """3x3 intrinsic matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def project(self, points_cam: NDArrayF) -> NDArrayF:
+        """Project points (N,3) in the optical frame to pixels (N,2); distortion is ignored (rectified)."""
+        z = points_cam[:, 2]
+        return np.column_stack([self.fx * points_cam[:, 0] / z + self.cx, self.fy * points_cam[:, 1] / z + self.cy])
+
+
+@dataclass
+class StereoCamera:
+    """A rectified stereo pair: left and right models share intrinsics; right is ``baseline_m`` along +x."""
+
+    left: CameraModel
+    right: CameraModel
+    baseline_m: float
+
+    def __post_init__(self) -> None:
+        if self.baseline_m <= 0:
+            raise CalibrationError(f"stereo camera: baseline_m must be > 0, got {self.baseline_m}")
+
+    @property
+    def T_left_right(self) -> NDArrayF:
+        return se3.make_T(t=[self.baseline_m, 0.0, 0.0])
+
+
+@dataclass
+class RigCamera:
+    """One named camera of the rig with its extrinsic ``T_base_cam``."""
+
+    name: str
+    kind: CameraKind
+    model: CameraModel
+    T_base_cam: NDArrayF
+    baseline_m: float | None = None
+
+    @property
+    def stereo(self) -> StereoCamera:
+        if self.kind != "stereo" or self.baseline_m is None:
+            raise CalibrationError(f"camera {self.name}: not a stereo camera")
+        return StereoCamera(self.model, self.model, self.baseline_m)
+
+
+@dataclass
+class Rig:
+    """Cameras with their extrinsics, the GNSS antenna lever arm and an optional datum."""
+
+    cameras: dict[str, RigCamera] = field(default_factory=dict)
+    T_base_antenna: NDArrayF = field(default_factory=lambda: np.eye(4))
+    datum: Datum | None = None
+
+    # --- yaml ----------------------------------------------------------------------------------------
+    @staticmethod
+    def load(path: str | os.PathLike[str]) -> Rig:
+        p = Path(path)
+        if not p.is_file():
+            raise CalibrationError(f"{p}: no such rig file")
+        try:
+            doc = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise CalibrationError(f"{p}: not valid YAML ({e})") from None
+        return Rig.from_dict(doc, str(p))
+
+    @staticmethod
+    def from_dict(doc: dict[str, Any], where: str = "rig.yaml") -> Rig:
+        if not isinstance(doc, dict):
+            raise CalibrationError(f"{where}: expected a mapping at top level")
+        datum = None
+        if doc.get("datum") is not None:
+            d = doc["datum"]
+            try:
+                datum = Datum(float(d["lat"]), float(d["lon"]), float(d.get("alt", 0.0)))
+            except (KeyError, TypeError, ValueError) as e:
+                raise CalibrationError(f"{where} field datum: expected {{lat, lon, alt}} in degrees/metres ({e})") from None
+            except FieldgraphError as e:
+                raise CalibrationError(f"{where} field {e}") from None
+        T_base_antenna = np.eye(4)
+        ant = doc.get("antenna") or {}
+        if "T_base_antenna" in ant:
+            T_base_antenna = parse_transform(ant["T_base_antenna"], f"{where} field antenna.T_base_antenna")
+        cams: dict[str, RigCamera] = {}
+        for name, c in (doc.get("cameras") or {}).items():
+            w = f"{where} field cameras.{name}"
+            if not isinstance(c, dict):
+                raise CalibrationError(f"{w}: expected a mapping")
+            kind = c.get("kind", "mono")
+            if kind not in ("stereo", "mono", "rgbd"):
+                raise CalibrationError(f"{w}.kind: must be stereo|mono|rgbd, got {kind!r}")
+            try:
+                model = CameraModel(
+                    int(c["width"]), int(c["height"]), float(c["fx"]), float(c["fy"]),
+                    float(c["cx"]), float(c["cy"]), np.asarray(c.get("distortion", [0.0] * 5), dtype=float),
+                )
+            except KeyError as e:
+                raise CalibrationError(f"{w}: missing intrinsic {e.args[0]!r} (need width height fx fy cx cy)") from None
+            except (TypeError, ValueError) as e:
+                raise CalibrationError(f"{w}: bad intrinsics ({e})") from None
+            except FieldgraphError as e:
+                raise CalibrationError(f"{w}: {e}") from None
+            if "T_base_cam" not in c:
+                raise CalibrationError(f"{w}: missing T_base_cam")
+            baseline = c.get("baseline_m")
+            if kind == "stereo" and (baseline is None or float(baseline) <= 0):
+                raise CalibrationError(f"{w}.baseline_m: a stereo camera needs baseline_m > 0, got {baseline!r}")
+            cams[name] = RigCamera(
+                name, kind, model, parse_transform(c["T_base_cam"], f"{w}.T_base_cam"),
+                None if baseline is None else float(baseline),
+            )
+        return Rig(cams, T_base_antenna, datum)
+
+    def to_dict(self) -> dict[str, Any]:
+        doc: dict[str, Any] = {}
+        if self.datum is not None:
+            doc["datum"] = {"lat": self.datum.lat, "lon": self.datum.lon, "alt": self.datum.alt}
+        doc["antenna"] = {"T_base_antenna": {"matrix": self.T_base_antenna.tolist()}}
+        cams: dict[str, Any] = {}
+        for name, c in self.cameras.items():
+            m = c.model
+            d: dict[str, Any] = {
+                "kind": c.kind, "width": m.width, "height": m.height, "fx": m.fx, "fy": m.fy,
+                "cx": m.cx, "cy": m.cy, "distortion": m.distortion.tolist(),
+                "T_base_cam": {"matrix": c.T_base_cam.tolist()},
+            }
+            if c.baseline_m is not None:
+                d["baseline_m"] = c.baseline_m
+            cams[name] = d
+        doc["cameras"] = cams
+        return doc
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        atomic_write_text(Path(path), yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+
+def parse_transform(node: Any, where: str) -> NDArrayF:
+    """Parse ``{matrix}``, ``{xyz, quat_xyzw}`` or ``{xyz, rpy_deg}`` into a checked 4x4 transform."""
+    if not isinstance(node, dict):
+        raise CalibrationError(f"{where}: expected a mapping with matrix, or xyz and quat_xyzw / rpy_deg")
+    try:
+        if "matrix" in node:
+            T = np.asarray(node["matrix"], dtype=np.float64)
+        else:
+            xyz = np.asarray(node.get("xyz", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(3)
+            if "quat_xyzw" in node:
+                q = np.asarray(node["quat_xyzw"], dtype=np.float64).reshape(4)
+                if abs(np.linalg.norm(q) - 1.0) > 1e-3:
+                    raise CalibrationError(f"{where}.quat_xyzw: quaternion must be unit, norm is {np.linalg.norm(q):.4f}")
+                R = se3.quat_xyzw_to_R(q)
+            elif "rpy_deg" in node:
+                r, p_, y = np.radians(np.asarray(node["rpy_deg"], dtype=np.float64).reshape(3))
+                R = se3.rpy_to_R(r, p_, y)
+            else:
+                R = np.eye(3)
+            T = se3.make_T(R, xyz)
+    except (TypeError, ValueError) as e:
+        raise CalibrationError(f"{where}: malformed transform ({e})") from None
+    try:
+        return se3.check_transform(T, where, tol=1e-5)
+    except FieldgraphError as e:
+        raise CalibrationError(str(e)) from None

@@ -1,0 +1,150 @@
+"""Sensor records (GnssFix, WheelOdom, StereoFrame, RgbdFrame) and the CSV readers/writers for them."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, get_args
+
+import numpy as np
+import numpy.typing as npt
+
+from slam.errors import DatasetError
+from slam.trajectory import atomic_write_text
+
+NDArrayF = npt.NDArray[np.float64]
+FixType = Literal["none", "single", "dgps", "float", "fixed"]
+FIX_TYPES: tuple[str, ...] = get_args(FixType)
+#: Ordering used by the fix-type gate: a higher rank is a better solution.
+FIX_RANK = {name: i for i, name in enumerate(FIX_TYPES)}
+
+
+@dataclass(frozen=True)
+class GnssFix:
+    """One GNSS solution: WGS84 lat/lon (deg), ellipsoidal height (m), fix type, 1-sigma (m)."""
+
+    stamp: float
+    lat: float
+    lon: float
+    alt: float
+    fix: FixType
+    sigma_h: float
+    sigma_v: float
+
+
+@dataclass(frozen=True)
+class WheelOdom:
+    """Body-frame velocity from wheel encoders: vx, vy (m/s), wz (rad/s) at ``stamp`` (s)."""
+
+    stamp: float
+    vx: float
+    vy: float
+    wz: float
+
+
+@dataclass
+class StereoFrame:
+    """A rectified stereo pair of one camera at one stamp."""
+
+    stamp: float
+    camera: str
+    left: npt.NDArray[np.uint8]
+    right: npt.NDArray[np.uint8]
+
+
+@dataclass
+class RgbdFrame:
+    """Colour image (H,W,3 uint8) and metric depth (H,W float32, metres, 0 = invalid) of one camera."""
+
+    stamp: float
+    camera: str
+    rgb: npt.NDArray[np.uint8]
+    depth_m: npt.NDArray[np.float32]
+
+
+GNSS_COLUMNS = ["stamp", "lat", "lon", "alt", "fix", "sigma_h", "sigma_v"]
+WHEEL_COLUMNS = ["stamp", "vx", "vy", "wz"]
+
+
+def _read_csv_rows(path: Path, columns: list[str]) -> list[tuple[int, dict[str, str]]]:
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such file")
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        header = [h.strip() for h in (reader.fieldnames or [])]
+        missing = [c for c in columns if c not in header]
+        if missing:
+            raise DatasetError(
+                f"{path} line 1: header must contain {','.join(columns)}; missing {','.join(missing)}"
+            )
+        reader.fieldnames = header
+        return [(i, row) for i, row in enumerate(reader, start=2)]
+
+
+def _num(row: dict[str, str], key: str, path: Path, lineno: int) -> float:
+    v = row.get(key)
+    try:
+        x = float(v)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise DatasetError(f"{path} line {lineno} field {key}: expected a number, got {v!r}") from None
+    if not np.isfinite(x):
+        raise DatasetError(f"{path} line {lineno} field {key}: value is not finite ({v!r})")
+    return x
+
+
+def _check_increasing(stamps: Sequence[float], path: Path, first_line: int = 2) -> None:
+    for i in range(1, len(stamps)):
+        if stamps[i] <= stamps[i - 1]:
+            raise DatasetError(
+                f"{path} line {first_line + i} field stamp: stamps must be strictly increasing, "
+                f"got {stamps[i]!r} after {stamps[i - 1]!r}"
+            )
+
+
+def read_gnss_csv(path: str | os.PathLike[str]) -> list[GnssFix]:
+    """Read ``gnss.csv`` (stamp,lat,lon,alt,fix,sigma_h,sigma_v). Raises DatasetError on bad rows."""
+    p = Path(path)
+    fixes: list[GnssFix] = []
+    for lineno, row in _read_csv_rows(p, GNSS_COLUMNS):
+        fix = (row.get("fix") or "").strip()
+        if fix not in FIX_TYPES:
+            raise DatasetError(f"{p} line {lineno} field fix: must be one of {'|'.join(FIX_TYPES)}, got {fix!r}")
+        vals = {k: _num(row, k, p, lineno) for k in GNSS_COLUMNS if k != "fix"}
+        if not -90.0 <= vals["lat"] <= 90.0:
+            raise DatasetError(f"{p} line {lineno} field lat: must be in [-90, 90] degrees, got {vals['lat']}")
+        if not -180.0 <= vals["lon"] <= 180.0:
+            raise DatasetError(f"{p} line {lineno} field lon: must be in [-180, 180] degrees, got {vals['lon']}")
+        for k in ("sigma_h", "sigma_v"):
+            if vals[k] < 0:
+                raise DatasetError(f"{p} line {lineno} field {k}: must be >= 0 metres, got {vals[k]}")
+        fixes.append(GnssFix(vals["stamp"], vals["lat"], vals["lon"], vals["alt"], fix, vals["sigma_h"], vals["sigma_v"]))  # type: ignore[arg-type]
+    _check_increasing([f.stamp for f in fixes], p)
+    return fixes
+
+
+def write_gnss_csv(path: str | os.PathLike[str], fixes: Sequence[GnssFix]) -> None:
+    buf = io.StringIO()
+    buf.write(",".join(GNSS_COLUMNS) + "\n")
+    for f in fixes:
+        buf.write(f"{f.stamp:.6f},{f.lat:.10f},{f.lon:.10f},{f.alt:.4f},{f.fix},{f.sigma_h:.4f},{f.sigma_v:.4f}\n")
+    atomic_write_text(Path(path), buf.getvalue())
+
+
+def read_wheel_csv(path: str | os.PathLike[str]) -> list[WheelOdom]:
+    """Read ``wheel.csv`` (stamp,vx,vy,wz)."""
+    p = Path(path)
+    out = [WheelOdom(*(_num(row, k, p, lineno) for k in WHEEL_COLUMNS)) for lineno, row in _read_csv_rows(p, WHEEL_COLUMNS)]
+    _check_increasing([w.stamp for w in out], p)
+    return out
+
+
+def write_wheel_csv(path: str | os.PathLike[str], odom: Sequence[WheelOdom]) -> None:
+    buf = io.StringIO()
+    buf.write(",".join(WHEEL_COLUMNS) + "\n")
+    for w in odom:
+        buf.write(f"{w.stamp:.6f},{w.vx:.6f},{w.vy:.6f},{w.wz:.6f}\n")
+    atomic_write_text(Path(path), buf.getvalue())
