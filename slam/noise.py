@@ -5,8 +5,7 @@ Every Pose3 noise model in the project is built here, by name, so that order is 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import gtsam
 import numpy as np
@@ -22,19 +21,19 @@ RobustKind = Literal["none", "huber", "cauchy", "tukey"]
 MIN_SIGMA = 1e-6
 
 
-def _vec3(x: float | Sequence[float] | npt.ArrayLike, name: str) -> NDArrayF:
+def _vec3(x: npt.ArrayLike, name: str) -> NDArrayF:
     v = np.broadcast_to(np.asarray(x, dtype=np.float64), (3,)).copy()
     if not np.all(np.isfinite(v)) or np.any(v < MIN_SIGMA):
         raise ConfigError(f"{name}: sigmas must be finite and >= {MIN_SIGMA}, got {v.tolist()}")
     return v
 
 
-def pose3_sigmas(*, rot_rad: float | Sequence[float], trans_m: float | Sequence[float]) -> NDArrayF:
+def pose3_sigmas(*, rot_rad: npt.ArrayLike, trans_m: npt.ArrayLike) -> NDArrayF:
     """Pose3 sigma vector (6,) in GTSAM's order ``[rot(3) rad, trans(3) m]``."""
     return np.concatenate([_vec3(rot_rad, "rot_rad"), _vec3(trans_m, "trans_m")])
 
 
-def pose3_noise(*, rot_rad: float | Sequence[float], trans_m: float | Sequence[float]) -> gtsam.noiseModel.Diagonal:
+def pose3_noise(*, rot_rad: npt.ArrayLike, trans_m: npt.ArrayLike) -> gtsam.noiseModel.Diagonal:
     """Diagonal Pose3 noise model; arguments by name so the rotation-first order cannot be swapped."""
     return gtsam.noiseModel.Diagonal.Sigmas(pose3_sigmas(rot_rad=rot_rad, trans_m=trans_m))
 
@@ -47,7 +46,7 @@ def pose3_noise_cov(cov_rot_trans: NDArrayF) -> gtsam.noiseModel.Gaussian:
     return gtsam.noiseModel.Gaussian.Covariance(c)
 
 
-def point3_noise(*, sigma_m: float | Sequence[float]) -> gtsam.noiseModel.Diagonal:
+def point3_noise(*, sigma_m: npt.ArrayLike) -> gtsam.noiseModel.Diagonal:
     """Diagonal noise for a 3-vector position measurement (east, north, up) in metres."""
     return gtsam.noiseModel.Diagonal.Sigmas(_vec3(sigma_m, "sigma_m"))
 
@@ -56,9 +55,10 @@ def robust(base: gtsam.noiseModel.Base, kind: RobustKind, k: float) -> gtsam.noi
     """Wrap ``base`` in an M-estimator (threshold ``k`` in sigmas of the whitened error)."""
     if kind == "none":
         return base
-    est = {
+    kinds: dict[str, Any] = {
         "huber": gtsam.noiseModel.mEstimator.Huber,
         "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
         "tukey": gtsam.noiseModel.mEstimator.Tukey,
-    }[kind].Create(k)
+    }
+    est = kinds[kind].Create(k)
     return gtsam.noiseModel.Robust.Create(est, base)

@@ -157,3 +157,20 @@ def pose2_to_T(pose: gtsam.Pose2) -> NDArrayF:
     """Lift a planar gtsam.Pose2 to a 4x4 transform (z = 0, rotation about z)."""
     c, s = np.cos(pose.theta()), np.sin(pose.theta())
     return make_T(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), [pose.x(), pose.y(), 0.0])
+
+
+def fit_yaw_translation(points_src: NDArrayF, points_dst: NDArrayF, weights: NDArrayF | None = None) -> NDArrayF:
+    """Least-squares 4-DoF fit (rotation about z, translation) mapping ``points_src`` (N,3) onto
+    ``points_dst`` (N,3); returns ``T_dst_src``. Gravity-aligned frames make roll/pitch known, and a
+    nearly planar path leaves them poorly observed, so only yaw is fitted (closed form)."""
+    w = np.ones(len(points_src)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    cs = (w[:, None] * points_src).sum(axis=0)
+    cd = (w[:, None] * points_dst).sum(axis=0)
+    a = points_src - cs
+    b = points_dst - cd
+    s_sin = float(np.sum(w * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])))
+    s_cos = float(np.sum(w * (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])))
+    yaw = float(np.arctan2(s_sin, s_cos))
+    R = rpy_to_R(0.0, 0.0, yaw)
+    return make_T(R, cd - R @ cs)
