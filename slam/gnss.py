@@ -160,3 +160,36 @@ def add_gnss_factors(pg: PoseGraph, fixes: Sequence[GnssFix], datum: Datum, T_ba
                position=p_world, lever=att.lever_arm_k)
         n_added += 1
     return n_added
+
+
+def gnss_only_trajectory(fixes: Sequence[GnssFix], datum: Datum, T_base_antenna: NDArrayF, stamps: NDArrayF,
+                         cfg: GnssConfig | None = None) -> NDArrayF:
+    """The GNSS-only baseline: base poses (N,4,4) at ``stamps`` from the admitted fixes alone.
+
+    Antenna positions are interpolated linearly in time (outages bridged by a straight line, ends held),
+    heading comes from the direction of travel, roll and pitch are zero, and the lever arm is removed
+    with that heading. This is what a robot that trusts its receiver and nothing else would report.
+    """
+    cfg = cfg or GnssConfig()
+    min_rank = max(FIX_RANK[cfg.min_fix], FIX_RANK["single"])
+    good = [f for f in fixes if FIX_RANK[f.fix] >= min_rank]
+    if len(good) < 2:
+        raise ConfigError(f"GNSS-only baseline needs at least 2 admitted fixes, got {len(good)}")
+    p = fix_positions(good, datum)
+    t = np.array([f.stamp for f in good])
+    ant = np.column_stack([np.interp(stamps, t, p[:, k]) for k in range(3)])
+    d = np.gradient(ant[:, :2], axis=0)
+    moving = np.linalg.norm(d, axis=1) > 1e-3
+    yaw = np.arctan2(d[:, 1], d[:, 0])
+    if moving.any():
+        # Hold the last heading while standing still.
+        idx = np.where(moving, np.arange(len(yaw)), 0)
+        np.maximum.accumulate(idx, out=idx)
+        yaw = yaw[idx]
+    out = np.tile(np.eye(4), (len(stamps), 1, 1))
+    lever = np.asarray(T_base_antenna, dtype=np.float64)[:3, 3]
+    for n in range(len(stamps)):
+        R = se3.rpy_to_R(0.0, 0.0, float(yaw[n]))
+        out[n, :3, :3] = R
+        out[n, :3, 3] = ant[n] - R @ lever
+    return out

@@ -16,7 +16,7 @@ after both its keys and its stamp, so nothing uses data from the future.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -251,6 +251,7 @@ def _step_cov(pg: PoseGraph, k: int, idx_set: set[int], by: dict[int, list[int]]
 
 def _run_online(pg: PoseGraph, smoother: Any, gate_p: float,
                 sources: Sequence[str] | None, lag_s: float | None,
+                progress: Callable[[int], None] | None = None,
                 ) -> tuple[gtsam.Values, list[int], list[Rejection], NDArrayF, dict[int, NDArrayF]]:
     idx = _enabled_indices(pg, sources)
     idx_set = set(idx)
@@ -314,6 +315,8 @@ def _run_online(pg: PoseGraph, smoother: Any, gate_p: float,
         else:
             smoother.update(new_graph, new_values)
         times[pos] = time.perf_counter() - t0
+        if progress is not None:
+            progress(1)
         # The newest estimate of every pose still in the window (iSAM2: of the newest pose only,
         # the rest are fetched at the end).
         if fixed_lag:
@@ -337,13 +340,13 @@ def _isam_params(threshold: float, skip: int) -> gtsam.ISAM2Params:
     return p
 
 
-def solve_isam2(pg: PoseGraph, config: Isam2Config | None = None,
-                sources: Sequence[str] | None = None) -> SmootherResult:
+def solve_isam2(pg: PoseGraph, config: Isam2Config | None = None, sources: Sequence[str] | None = None,
+                progress: Callable[[int], None] | None = None) -> SmootherResult:
     """iSAM2 with one update per keyframe; the result is the estimate after the last update."""
     cfg = config or Isam2Config()
     t0 = time.perf_counter()
     isam = gtsam.ISAM2(_isam_params(cfg.relinearize_threshold, cfg.relinearize_skip))
-    final, used, rejected, times, _ = _run_online(pg, isam, cfg.gate_p, sources, None)
+    final, used, rejected, times, _ = _run_online(pg, isam, cfg.gate_p, sources, None, progress)
     for _ in range(cfg.final_updates):
         isam.update()
     final = isam.calculateEstimate()
@@ -356,8 +359,8 @@ def solve_isam2(pg: PoseGraph, config: Isam2Config | None = None,
     )
 
 
-def solve_fixed_lag(pg: PoseGraph, config: FixedLagConfig | None = None,
-                    sources: Sequence[str] | None = None) -> SmootherResult:
+def solve_fixed_lag(pg: PoseGraph, config: FixedLagConfig | None = None, sources: Sequence[str] | None = None,
+                    progress: Callable[[int], None] | None = None) -> SmootherResult:
     """Incremental fixed-lag smoother; ``poses`` are each keyframe's estimate as it left the window
     (what a robot running it live would have had), the last window's poses at their final value."""
     cfg = config or FixedLagConfig()
@@ -365,7 +368,7 @@ def solve_fixed_lag(pg: PoseGraph, config: FixedLagConfig | None = None,
         raise ConfigError(f"fixed_lag.lag_s must be > 0 s, got {cfg.lag_s}")
     t0 = time.perf_counter()
     fl = gtsam.IncrementalFixedLagSmoother(cfg.lag_s, _isam_params(cfg.relinearize_threshold, cfg.relinearize_skip))
-    final, used, rejected, times, left = _run_online(pg, fl, cfg.gate_p, sources, cfg.lag_s)
+    final, used, rejected, times, left = _run_online(pg, fl, cfg.gate_p, sources, cfg.lag_s, progress)
     kfs = pg.keyframe_indices()
     poses = np.stack([left[k] if k in left else final.atPose3(key(k)).matrix() for k in kfs])
     values = gtsam.Values()
@@ -382,12 +385,12 @@ def solve_fixed_lag(pg: PoseGraph, config: FixedLagConfig | None = None,
 
 def solve(pg: PoseGraph, smoother: SmootherName, sources: Sequence[str] | None = None,
           batch: BatchConfig | None = None, isam2: Isam2Config | None = None,
-          fixed_lag: FixedLagConfig | None = None) -> SmootherResult:
+          fixed_lag: FixedLagConfig | None = None, progress: Callable[[int], None] | None = None) -> SmootherResult:
     """Dispatch by name."""
     if smoother == "batch":
         return solve_batch(pg, batch, sources=sources)
     if smoother == "isam2":
-        return solve_isam2(pg, isam2, sources)
+        return solve_isam2(pg, isam2, sources, progress)
     if smoother == "fixed_lag":
-        return solve_fixed_lag(pg, fixed_lag, sources)
+        return solve_fixed_lag(pg, fixed_lag, sources, progress)
     raise ConfigError(f"unknown smoother {smoother!r}; expected batch|isam2|fixed_lag")

@@ -14,13 +14,13 @@ import numpy.typing as npt
 from scipy.spatial.transform import Rotation, Slerp
 
 from slam import se3
-from slam.errors import DatasetError
+from slam.errors import DatasetError, FieldgraphError
 
 NDArrayF = npt.NDArray[np.float64]
 TrajectoryFormat = Literal["tum", "kitti", "euroc"]
 
 
-@dataclass
+@dataclass(eq=False)
 class Trajectory:
     """Poses ``T_world_base`` (N,4,4) at strictly increasing ``stamps`` (N,) in seconds."""
 
@@ -49,7 +49,10 @@ class Trajectory:
                 f"{name}: stamps must be strictly increasing; pose {i + 1} has stamp "
                 f"{self.stamps[i + 1]!r} after {self.stamps[i]!r}"
             )
-        se3.check_transforms(self.poses, name=name, tol=1e-4)
+        try:
+            se3.check_transforms(self.poses, name=name, tol=1e-4)
+        except FieldgraphError as e:
+            raise DatasetError(str(e)) from None
         return self
 
     # --- container ----------------------------------------------------------------------------------
@@ -57,7 +60,10 @@ class Trajectory:
         return len(self.stamps)
 
     def __getitem__(self, idx: slice | npt.NDArray[np.bool_] | npt.NDArray[np.int_]) -> Trajectory:
-        return Trajectory(self.stamps[idx], self.poses[idx])
+        """A sub-trajectory (a copy); use ``poses[i]`` for one pose."""
+        if isinstance(idx, int | np.integer):
+            raise TypeError("Trajectory[i] with an integer: use traj.poses[i] / traj.stamps[i], or a slice")
+        return Trajectory(self.stamps[idx].copy(), self.poses[idx].copy())
 
     @property
     def positions(self) -> NDArrayF:
@@ -76,6 +82,8 @@ class Trajectory:
 
     def distances(self) -> NDArrayF:
         """Cumulative travelled distance (N,) in metres, starting at 0."""
+        if len(self) == 0:
+            return np.zeros(0)
         steps = np.linalg.norm(np.diff(self.positions, axis=0), axis=1)
         return np.concatenate([[0.0], np.cumsum(steps)])
 
