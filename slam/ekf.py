@@ -36,7 +36,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -361,9 +361,8 @@ def _gnss_update(
         d = math.inf
     if not d <= threshold:  # also rejects NaN
         return d
-    h_fn: Callable[[NDArrayF], NDArrayF] = lambda _x: hx  # noqa: E731  # x is unchanged since hx, H
-    H_fn: Callable[[NDArrayF], NDArrayF] = lambda _x: H  # noqa: E731
-    ekf.update(z, HJacobian=H_fn, Hx=h_fn, R=R_z)
+    # filterpy re-evaluates h and H at ekf.x, which is where they were just evaluated: hand them over.
+    ekf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: hx, R=R_z)
     x = ekf.x
     x[3] = wrap_angle(float(x[3]))
     x[5] = wrap_angle(float(x[5]))
@@ -376,7 +375,7 @@ def run_ekf(
     steps: Sequence[OdomStep],
     gnss: Sequence[GnssMeasurement],
     T_base_antenna: NDArrayF,
-    config: EkfConfig = EkfConfig(),  # noqa: B008  # frozen, so sharing the default is safe
+    config: EkfConfig = EkfConfig(),  # frozen, so sharing the default instance is safe
 ) -> EkfResult:
     """Filter odometry steps and GNSS fixes in time order; return the pose at every keyframe.
 
