@@ -6,7 +6,7 @@ import json
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -223,6 +223,12 @@ class RunPipeline:
                 if other in self.variants:
                     agree[f"{other}_vs_batch_rms_m"] = rms_between(b, self.variants[other].trajectory)
             if "fused_isam2" in self.variants:
+                # The solver check: batch over exactly the factors iSAM2 admitted online.
+                r_i = self.variants["fused_isam2"].result
+                assert r_i is not None
+                same = solve_batch(self.pg, replace(self.config.batch, gate_rounds=0), sources=None,
+                                   indices=r_i.used)
+                agree["isam2_vs_batch_same_factors_rms_m"] = rms_between(_traj(same), self.variants["fused_isam2"].trajectory)
                 agree["isam2_vs_batch_last_pose_m"] = float(
                     np.linalg.norm(b.positions[-1] - self.variants["fused_isam2"].trajectory.positions[-1]))
             rep["agreement"] = agree
@@ -286,8 +292,6 @@ class RunPipeline:
 
 
 def _with_gnc(cfg: OptimizeConfig) -> Any:
-    from dataclasses import replace
-
     return replace(cfg.batch, robust="gnc")
 
 

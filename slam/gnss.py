@@ -62,8 +62,6 @@ class GnssConfig:
     """Robust kernel on every GNSS factor (whitened units)."""
     robust_k: float = 1.5
     """Robust kernel threshold in sigmas."""
-    gate_p: float = 0.999
-    """Chi-square gate quantile (3 dof) against the current estimate; 1.0 disables the gate."""
     max_attach_gap_s: float = 1.5
     """A fix farther than this (s) from both neighbouring keyframes is rejected (``no_keyframe``)."""
 
@@ -75,8 +73,6 @@ class GnssConfig:
                 v = table.get(fix)
                 if v is None or not np.isfinite(v) or v < MIN_SIGMA:
                     raise ConfigError(f"gnss.{name}.{fix} must be a sigma > 0 metres, got {v!r}")
-        if not 0.0 < self.gate_p <= 1.0:
-            raise ConfigError(f"gnss.gate_p must be in (0, 1], got {self.gate_p}")
 
 
 def fix_sigmas(fix: GnssFix, cfg: GnssConfig) -> NDArrayF:

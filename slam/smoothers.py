@@ -33,6 +33,13 @@ NDArrayF = npt.NDArray[np.float64]
 GATED_SOURCES: tuple[str, ...] = ("gnss", "tag", "qr")
 SmootherName = Literal["batch", "isam2", "fixed_lag"]
 
+#: Online gate quantile (chi-square, about 6.8 sigma for 3 dof). GNSS errors under canopy are
+#: time-correlated, so receiver sigmas are optimistic against a smoother that has been following
+#: that error: a 99.9 % gate rejected 79 good fixes on the demo's ``net`` run and left iSAM2 13 cm
+#: from batch; at this quantile it rejects 5 and still catches every 10-50 m multipath jump. The
+#: robust kernel handles the moderate errors in between.
+ONLINE_GATE_P = 1.0 - 1e-9
+
 
 @dataclass
 class BatchConfig:
@@ -56,7 +63,8 @@ class Isam2Config:
 
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
-    gate_p: float = 0.999
+    gate_p: float = ONLINE_GATE_P
+    """Chi-square quantile of the online gate (innovation with the pose marginal); 1.0 disables it."""
     final_updates: int = 2
     """Extra empty updates after the last keyframe (relinearization to convergence)."""
 
@@ -66,9 +74,11 @@ class FixedLagConfig:
     """Incremental fixed-lag smoother; each pose is reported as it leaves the window."""
 
     lag_s: float = 10.0
+    """Window length (s)."""
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
-    gate_p: float = 0.999
+    gate_p: float = ONLINE_GATE_P
+    """Chi-square quantile of the online gate; 1.0 disables it."""
 
 
 @dataclass
@@ -119,12 +129,19 @@ def _enabled_indices(pg: PoseGraph, sources: Sequence[str] | None) -> list[int]:
 # --- batch --------------------------------------------------------------------------------------------
 
 def solve_batch(pg: PoseGraph, config: BatchConfig | None = None, initial: gtsam.Values | None = None,
-                sources: Sequence[str] | None = None) -> SmootherResult:
-    """Solve the whole graph at once (LM, or GNC with ``robust='gnc'``), then gate and re-solve."""
+                sources: Sequence[str] | None = None, indices: Sequence[int] | None = None) -> SmootherResult:
+    """Solve the whole graph at once (LM, or GNC with ``robust='gnc'``), then gate and re-solve.
+
+    ``sources`` restricts the factors by source; ``indices`` to an explicit set (e.g. the factors an
+    online smoother admitted, to compare solvers on identical input).
+    """
     cfg = config or BatchConfig()
     t0 = time.perf_counter()
     values0 = pg.initial if initial is None else initial
-    idx = list(range(len(pg))) if sources is None else _enabled_indices(pg, sources)
+    if indices is not None:
+        idx = list(indices)
+    else:
+        idx = list(range(len(pg))) if sources is None else _enabled_indices(pg, sources)
     gated = [n for n in idx if pg.factors[n].source in GATED_SOURCES]
     rejected: list[Rejection] = []
     excluded: set[int] = set()

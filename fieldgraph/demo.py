@@ -1,0 +1,100 @@
+"""``fieldgraph demo``: simulate the synthetic orchard under each GNSS preset, optimize, evaluate, report."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from fieldgraph.config import OptimizeConfig
+from fieldgraph.pipeline import RunPipeline, write_json
+
+DEMO_SMOOTHERS = ("batch", "batch_gnc", "isam2", "fixed_lag")
+
+
+def _ate(rep: dict[str, Any], variant: str) -> float:
+    v = rep["variants"].get(variant, {})
+    return float(v.get("ape_trans_m", {}).get("rmse", float("nan")))
+
+
+def acceptance(reports: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The foundation issue's acceptance checks, computed from the reports (targets are the issue's)."""
+    out: dict[str, dict[str, Any]] = {}
+
+    def check(name: str, value: float, target: str, ok: bool) -> None:
+        out[name] = {"value": value, "target": target, "pass": bool(ok)}
+
+    if "open" in reports:
+        a = _ate(reports["open"], "fused_batch")
+        check("open: fused ATE RMSE (m)", a, "<= 0.03", a <= 0.03)
+        fl = reports["open"].get("agreement", {}).get("fused_fixed_lag_vs_batch_rms_m", float("nan"))
+        check("open: fixed_lag vs batch RMS (m)", fl, "<= 0.05", fl <= 0.05)
+    if "net" in reports:
+        r = reports["net"]
+        f, g, o = _ate(r, "fused_batch"), _ate(r, "gnss_only"), _ate(r, "odometry_only")
+        check("net: fused ATE RMSE (m)", f, f"< GNSS-only {g:.3f} and odometry-only {o:.3f}", f < g and f < o)
+    if "net" in reports and "net-multipath" in reports:
+        a, b = _ate(reports["net"], "fused_batch"), _ate(reports["net-multipath"], "fused_batch")
+        growth = b / a - 1.0
+        check("net-multipath: fused ATE growth over net", growth, "<= 0.20", growth <= 0.20)
+    for preset in ("net", "net-multipath"):
+        if preset in reports:
+            f, e = _ate(reports[preset], "fused_batch"), _ate(reports[preset], "ekf")
+            gain = 1.0 - f / e
+            check(f"{preset}: smoother gain over EKF (ATE)", gain, ">= 0.30", gain >= 0.30)
+    for preset, r in reports.items():
+        ag = r.get("agreement", {}).get("fused_isam2_vs_batch_rms_m")
+        if ag is not None:
+            check(f"{preset}: isam2 vs batch RMS (m)", ag, "<= 0.01", ag <= 0.01)
+    return out
+
+
+def format_table(reports: dict[str, dict[str, Any]], checks: dict[str, dict[str, Any]]) -> str:
+    variants = ("fused_batch", "fused_batch_gnc", "fused_isam2", "fused_fixed_lag", "ekf", "gnss_only", "odometry_only")
+    lines = ["ATE RMSE (m), world frame, no alignment", f"{'preset':<15}" + "".join(f"{v:>17}" for v in variants)]
+    for preset, r in reports.items():
+        lines.append(f"{preset:<15}" + "".join(f"{_ate(r, v):>17.4f}" for v in variants))
+    lines.append("")
+    lines.append("acceptance")
+    for name, c in checks.items():
+        lines.append(f"  [{'PASS' if c['pass'] else 'FAIL'}] {name}: {c['value']:.4f} (target {c['target']})")
+    return "\n".join(lines)
+
+
+def run_demo(out: Path, presets: Sequence[str], seed: int = 0, config: OptimizeConfig | None = None,
+             log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
+    """Simulate, optimize, evaluate and report every preset into ``out``; returns the summary."""
+    from eval.simulate import PRESETS, simulate_run
+    from fieldgraph import report as report_mod
+
+    bad = [p for p in presets if p not in PRESETS]
+    if bad:
+        from slam.errors import ConfigError
+
+        raise ConfigError(f"--presets: unknown preset(s) {', '.join(bad)}; expected {', '.join(PRESETS)}")
+    cfg = config or OptimizeConfig()
+    reports: dict[str, dict[str, Any]] = {}
+    arts = []
+    t_all = time.perf_counter()
+    for preset in presets:
+        t0 = time.perf_counter()
+        run_dir = out / "runs" / preset
+        sim = simulate_run(run_dir, seed=seed, preset=preset)
+        t_sim = time.perf_counter() - t0
+        pipe = RunPipeline(run_dir, cfg, smoothers=DEMO_SMOOTHERS, baselines=True)
+        rep = pipe.run()
+        rep["simulation"] = sim.as_dict() if hasattr(sim, "as_dict") else dict(sim.__dict__)
+        rep["timings_s"]["simulate_s"] = t_sim
+        pipe.write(out / preset, rep)
+        reports[preset] = rep
+        arts.append(pipe.artifacts(rep))
+        log(f"{preset}: fused ATE {_ate(rep, 'fused_batch'):.4f} m ({time.perf_counter() - t0:.1f} s)")
+    checks = acceptance(reports)
+    summary = {"seed": seed, "presets": list(presets), "acceptance": checks,
+               "total_time_s": time.perf_counter() - t_all, "reports": reports}
+    write_json(out / "report.json", summary)
+    if arts:
+        arts[0] = {**arts[0], "summary": checks}
+        report_mod.write_html(out / "report.html", arts)
+    return {"table": format_table(reports, checks), "values": [c["value"] for c in checks.values()], **summary}
