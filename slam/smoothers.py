@@ -65,6 +65,9 @@ class Isam2Config:
     relinearize_skip: int = 1
     gate_p: float = ONLINE_GATE_P
     """Chi-square quantile of the online gate (innovation with the pose marginal); 1.0 disables it."""
+    gate_lockout_n: int = 4
+    """After this many consecutive, mutually consistent rejections the estimate is presumed wrong and
+    they are admitted (gate lock-out recovery); 0 disables."""
     final_updates: int = 2
     """Extra empty updates after the last keyframe (relinearization to convergence)."""
 
@@ -79,6 +82,9 @@ class FixedLagConfig:
     relinearize_skip: int = 1
     gate_p: float = ONLINE_GATE_P
     """Chi-square quantile of the online gate; 1.0 disables it."""
+    gate_lockout_n: int = 4
+    """After this many consecutive, mutually consistent rejections the estimate is presumed wrong and
+    they are admitted (gate lock-out recovery); 0 disables."""
 
 
 @dataclass
@@ -96,6 +102,8 @@ class SmootherResult:
     used: list[int] = field(default_factory=list)
     rejected: list[Rejection] = field(default_factory=list)
     update_times_s: NDArrayF = field(default_factory=lambda: np.zeros(0))
+    gate_recoveries: int = 0
+    """Online gate lock-outs undone (runs of consistent rejected measurements re-admitted)."""
 
 
 # --- helpers ------------------------------------------------------------------------------------------
@@ -224,7 +232,15 @@ def _schedule(pg: PoseGraph, idx: Sequence[int]) -> dict[int, list[int]]:
     return by
 
 
-def _innovation_chi2(pg: PoseGraph, n: int, values: gtsam.Values, P: NDArrayF) -> float:
+def _consistent(pg: PoseGraph, run: Sequence[tuple[int, NDArrayF, Rejection]]) -> bool:
+    """Do the innovations of a run of rejected measurements agree with each other (a common offset,
+    as after drift) rather than scatter (as independent multipath jumps do)?"""
+    r = np.stack([x[1] for x in run])
+    sig = max(float(np.max(pg.factors[n].base_noise.sigmas())) for n, _, _ in run)  # type: ignore[union-attr]
+    return bool(np.max(np.linalg.norm(r - r.mean(axis=0), axis=1)) < 3.0 * sig + 0.5)
+
+
+def _innovation_chi2(pg: PoseGraph, n: int, values: gtsam.Values, P: NDArrayF) -> tuple[float, NDArrayF]:
     """Chi-square of candidate ``n`` with the pose uncertainty ``P`` (6x6, GTSAM order) included."""
     f: Any = pg.graph.at(n)
     info = pg.factors[n]
@@ -243,7 +259,7 @@ def _innovation_chi2(pg: PoseGraph, n: int, values: gtsam.Values, P: NDArrayF) -
     else:
         J = np.eye(len(r))
     S = R_meas + J @ P @ J.T
-    return float(r @ np.linalg.solve(S, r))
+    return float(r @ np.linalg.solve(S, r)), r
 
 
 def _step_motion(pg: PoseGraph, k: int) -> NDArrayF:
@@ -268,8 +284,8 @@ def _step_cov(pg: PoseGraph, k: int, idx_set: set[int], by: dict[int, list[int]]
 
 def _run_online(pg: PoseGraph, smoother: Any, gate_p: float,
                 sources: Sequence[str] | None, lag_s: float | None,
-                progress: Callable[[int], None] | None = None,
-                ) -> tuple[gtsam.Values, list[int], list[Rejection], NDArrayF, dict[int, NDArrayF]]:
+                progress: Callable[[int], None] | None = None, lockout_n: int = 0,
+                ) -> tuple[gtsam.Values, list[int], list[Rejection], NDArrayF, dict[int, NDArrayF], int]:
     idx = _enabled_indices(pg, sources)
     idx_set = set(idx)
     by = _schedule(pg, idx)
@@ -281,6 +297,9 @@ def _run_online(pg: PoseGraph, smoother: Any, gate_p: float,
     fixed_lag = lag_s is not None
     est: dict[int, NDArrayF] = {}
     window: list[int] = []
+    window_set: set[int] = set()
+    held: dict[str, list[tuple[int, NDArrayF, Rejection]]] = {}
+    recoveries = 0
     for pos, k in enumerate(kfs):
         t_k = pg.stamps[k]
         new_values = gtsam.Values()
@@ -315,12 +334,28 @@ def _run_online(pg: PoseGraph, smoother: Any, gate_p: float,
                     P = P_prev
                 else:
                     P = np.asarray(smoother.marginalCovariance(kk), dtype=np.float64)
-                c = _innovation_chi2(pg, n, vals, P)
-                if c > _threshold(gate_p, int(pg.graph.at(n).dim())):
-                    rejected.append(_rejection(pg, n, c, "online"))
-                else:
+                c, r = _innovation_chi2(pg, n, vals, P)
+                src = pg.factors[n].source
+                if c <= _threshold(gate_p, int(pg.graph.at(n).dim())):
+                    held[src] = []
                     new_graph.add(pg.graph.at(n))
                     used.append(n)
+                    continue
+                rej = _rejection(pg, n, c, "online")
+                rejected.append(rej)
+                run = held.setdefault(src, [])
+                run.append((n, r, rej))
+                if lockout_n > 0 and len(run) >= lockout_n and _consistent(pg, run) and all(
+                        index_of(kk) in window_set or index_of(kk) == k or not fixed_lag for m, _, _ in run for kk in pg.factors[m].keys):
+                    # Gate lock-out: consecutive, mutually consistent measurements all disagree with the
+                    # estimate, so the estimate is what is wrong (drift after an outage, not multipath).
+                    undone = {id(x[2]) for x in run}
+                    for m, _, _ in run:
+                        new_graph.add(pg.graph.at(m))
+                        used.append(m)
+                    rejected = [x for x in rejected if id(x) not in undone]
+                    recoveries += 1
+                    held[src] = []
         t0 = time.perf_counter()
         if fixed_lag:
             assert lag_s is not None
@@ -340,6 +375,7 @@ def _run_online(pg: PoseGraph, smoother: Any, gate_p: float,
             cur = smoother.calculateEstimate()
             window.append(k)
             window = [j for j in window if cur.exists(key(j))]
+            window_set = set(window)
             for j in window:
                 est[j] = cur.atPose3(key(j)).matrix()
         else:
@@ -347,7 +383,7 @@ def _run_online(pg: PoseGraph, smoother: Any, gate_p: float,
             if pos > 0:
                 est[kfs[pos - 1]] = smoother.calculateEstimatePose3(key(kfs[pos - 1])).matrix()
     final = smoother.calculateEstimate()
-    return final, used, rejected, times, left_window
+    return final, used, rejected, times, left_window, recoveries
 
 
 def _isam_params(threshold: float, skip: int) -> gtsam.ISAM2Params:
@@ -363,7 +399,7 @@ def solve_isam2(pg: PoseGraph, config: Isam2Config | None = None, sources: Seque
     cfg = config or Isam2Config()
     t0 = time.perf_counter()
     isam = gtsam.ISAM2(_isam_params(cfg.relinearize_threshold, cfg.relinearize_skip))
-    final, used, rejected, times, _ = _run_online(pg, isam, cfg.gate_p, sources, None, progress)
+    final, used, rejected, times, _, rec = _run_online(pg, isam, cfg.gate_p, sources, None, progress, cfg.gate_lockout_n)
     for _ in range(cfg.final_updates):
         isam.update()
     final = isam.calculateEstimate()
@@ -372,7 +408,7 @@ def solve_isam2(pg: PoseGraph, config: Isam2Config | None = None, sources: Seque
         name="isam2", values=final, poses=_poses(pg, final), stamps=pg.stamps_array(),
         error_initial=float(g.error(pg.initial)), error_final=float(g.error(final)),
         iterations=len(times), time_s=time.perf_counter() - t0, used=used, rejected=rejected,
-        update_times_s=times,
+        update_times_s=times, gate_recoveries=rec,
     )
 
 
@@ -385,7 +421,8 @@ def solve_fixed_lag(pg: PoseGraph, config: FixedLagConfig | None = None, sources
         raise ConfigError(f"fixed_lag.lag_s must be > 0 s, got {cfg.lag_s}")
     t0 = time.perf_counter()
     fl = gtsam.IncrementalFixedLagSmoother(cfg.lag_s, _isam_params(cfg.relinearize_threshold, cfg.relinearize_skip))
-    final, used, rejected, times, left = _run_online(pg, fl, cfg.gate_p, sources, cfg.lag_s, progress)
+    final, used, rejected, times, left, rec = _run_online(pg, fl, cfg.gate_p, sources, cfg.lag_s, progress,
+                                                          cfg.gate_lockout_n)
     kfs = pg.keyframe_indices()
     poses = np.stack([left[k] if k in left else final.atPose3(key(k)).matrix() for k in kfs])
     values = gtsam.Values()
@@ -396,7 +433,7 @@ def solve_fixed_lag(pg: PoseGraph, config: FixedLagConfig | None = None, sources
         name="fixed_lag", values=values, poses=poses, stamps=pg.stamps_array(),
         error_initial=float(g.error(pg.initial)), error_final=float(g.error(values)),
         iterations=len(times), time_s=time.perf_counter() - t0, used=used, rejected=rejected,
-        update_times_s=times,
+        update_times_s=times, gate_recoveries=rec,
     )
 
 

@@ -1,0 +1,294 @@
+"""Pose-graph benchmark on SE-Sync's g2o set: fieldgraph (read_g2o + solve_batch) beside a plain gtsam script.
+
+Baseline, per dataset, is what GTSAM's own ``Pose2SLAMExample_g2o.py`` / ``Pose3SLAMExample_g2o.py`` do:
+``gtsam.readG2o``, a ``PriorFactorPose2/3`` at the identity on the first key with the examples' noise
+(variances 1e-6 m^2, 1e-6 m^2, 1e-8 rad^2 in 2D; 1e-6 rad^2 (rotation) and 1e-4 m^2 (translation) in 3D),
+then ``LevenbergMarquardtOptimizer(graph, initial, params).optimize()``. The examples run Gauss-Newton
+with GTSAM's default stopping rules; here LM runs with ``gtsam.LevenbergMarquardtParams()`` defaults, which
+carry the same stopping rules (max 100 iterations, relative and absolute error decrease 1e-5) -- printed
+at start. Ours: ``read_g2o``, the same prior through the PoseGraph API, ``solve_batch`` with a BatchConfig
+set to those numbers.
+
+Timing covers the solve only (optimizer construction + optimize for the baseline, the whole
+``solve_batch`` call for ours), best of ``--repeats`` runs in this process, the two sides alternating which
+goes first. Final errors must agree to 1e-6 relative. Then each initialization (given, odometry, and chordal
+for 3D / LAGO for 2D) is solved by ``solve_batch`` and its final error reported.
+
+    .venv/bin/python bench/pose_graph.py [--datasets intel,MIT] [--json out/pose_graph.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from importlib.metadata import version
+from pathlib import Path
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from slam import g2o
+from slam.graph import PoseGraph, key
+from slam.initialization import InitMethod, initialize
+from slam.noise import pose3_noise
+from slam.smoothers import BatchConfig, solve_batch
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SESYNC = DATA / "sesync_pose_graph_benchmarks"
+#: name -> file; the graphs the README cites (2D: M3500 is ``manhattan``).
+DATASETS: dict[str, str] = {
+    "parking-garage": "parking-garage.g2o",
+    "sphere2500": "sphere2500.g2o",
+    "manhattan": "manhattan.g2o",
+    "intel": "intel.g2o",
+    "CSAIL": "CSAIL.g2o",
+    "MIT": "MIT.g2o",
+    "kitti_05": "kitti_05.g2o",
+}
+#: The examples' prior variances (rotation first for Pose3; [x y theta] for Pose2).
+PRIOR_VARIANCES_3D = np.array([1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4])
+PRIOR_VARIANCES_2D = np.array([1e-6, 1e-6, 1e-8])
+#: Every dataset converges well within this on 2 cores (MIT needs the most: 17 iterations from 'given').
+MAX_ITERATIONS = 100
+REL_TOL = 1e-6  # final errors "equal"
+TARGET_RATIO = 1.10  # ours / plain solve time
+
+
+def plain_params() -> gtsam.LevenbergMarquardtParams:
+    """The baseline's LM parameters: GTSAM's defaults, with the examples' iteration cap stated."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(MAX_ITERATIONS)
+    return params
+
+
+def batch_config(params: gtsam.LevenbergMarquardtParams) -> BatchConfig:
+    """Ours, set to the baseline's numbers (BatchConfig leaves the rest at GTSAM's defaults too)."""
+    return BatchConfig(
+        max_iterations=int(params.getMaxIterations()),
+        relative_error_tol=float(params.getRelativeErrorTol()),
+        absolute_error_tol=float(params.getAbsoluteErrorTol()),
+        lambda_initial=float(params.getlambdaInitial()),
+    )
+
+
+def params_dict(p: gtsam.LevenbergMarquardtParams) -> dict[str, Any]:
+    return {
+        "maxIterations": int(p.getMaxIterations()),
+        "relativeErrorTol": float(p.getRelativeErrorTol()),
+        "absoluteErrorTol": float(p.getAbsoluteErrorTol()),
+        "errorTol": float(p.getErrorTol()),
+        "lambdaInitial": float(p.getlambdaInitial()),
+        "lambdaFactor": float(p.getlambdaFactor()),
+        "lambdaUpperBound": float(p.getlambdaUpperBound()),
+        "lambdaLowerBound": float(p.getlambdaLowerBound()),
+        "diagonalDamping": bool(p.getDiagonalDamping()),
+        "useFixedLambdaFactor": bool(p.getUseFixedLambdaFactor()),
+        "linearSolverType": str(p.getLinearSolverType()),
+        "orderingType": str(p.getOrderingType()),
+    }
+
+
+@dataclass
+class InitRow:
+    method: str
+    init_s: float
+    error_initial: float
+    error_final: float
+    iterations: int
+
+
+@dataclass
+class Row:
+    dataset: str
+    dim: str
+    poses: int
+    edges: int
+    read_plain_s: float
+    read_ours_s: float
+    """read_g2o: file text + pre-scan + gtsam.readG2o + re-keying into a PoseGraph."""
+    scan_s: float
+    rekey_s: float
+    """read_ours_s - read_plain_s - scan_s: re-keying to X(i) and PoseGraph bookkeeping (plus the text read)."""
+    solve_plain_s: float
+    solve_ours_s: float
+    ratio: float
+    iterations_plain: int
+    iterations_ours: int
+    error_plain: float
+    error_ours: float
+    error_rel_diff: float
+    inits: list[InitRow] = field(default_factory=list)
+    lowest_init: str = ""
+
+
+# --- the two sides ---------------------------------------------------------------------------------------
+
+def _plain_problem(path: Path, is3d: bool) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    graph, initial = gtsam.readG2o(str(path), is3d)
+    if is3d:
+        first_key = initial.keys()[0]
+        graph.add(gtsam.PriorFactorPose3(first_key, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Variances(PRIOR_VARIANCES_3D)))
+    else:
+        graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(), gtsam.noiseModel.Diagonal.Variances(PRIOR_VARIANCES_2D)))
+    return graph, initial
+
+
+def _plain_solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values,
+                 params: gtsam.LevenbergMarquardtParams) -> tuple[float, gtsam.Values, int]:
+    t0 = time.perf_counter()
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    result = optimizer.optimize()
+    return time.perf_counter() - t0, result, int(optimizer.iterations())
+
+
+def _our_problem(path: Path) -> PoseGraph:
+    pg = g2o.read_g2o(path)
+    first = pg.keyframe_indices()[0]
+    if pg.is3d:
+        # sigma = sqrt(variance): 1e-3 rad rotation, 1e-2 m translation.
+        pg.add_prior(first, np.eye(4), pose3_noise(rot_rad=1e-3, trans_m=1e-2))
+    else:
+        # slam.noise has no Pose2 helper yet; Pose2 tangent order is [x y theta].
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(PRIOR_VARIANCES_2D))
+        pg.add(gtsam.PriorFactorPose2(key(first), gtsam.Pose2(), noise), "prior", base_noise=noise)
+    return pg
+
+
+def _timed(fn: Any) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+# --- one dataset ---------------------------------------------------------------------------------------------
+
+def run_dataset(name: str, repeats: int, params: gtsam.LevenbergMarquardtParams) -> Row:
+    path = SESYNC / DATASETS[name]
+    text = path.read_text()
+    scan = g2o.scan_g2o(text, path)
+    is3d = scan.is3d
+    read_plain = min(_timed(lambda: gtsam.readG2o(str(path), is3d)) for _ in range(repeats))
+    read_ours = min(_timed(lambda: g2o.read_g2o(path)) for _ in range(repeats))
+    scan_s = min(_timed(lambda: g2o.scan_g2o(text, path)) for _ in range(repeats))
+
+    graph, initial = _plain_problem(path, is3d)
+    pg = _our_problem(path)
+    cfg = batch_config(params)
+    plain_times, our_times = [], []
+    plain_result: gtsam.Values | None = None
+    plain_its = 0
+    ours = None
+    for rep in range(repeats):
+        order = ("plain", "ours") if rep % 2 == 0 else ("ours", "plain")
+        for side in order:
+            if side == "plain":
+                dt, plain_result, plain_its = _plain_solve(graph, initial, params)
+                plain_times.append(dt)
+            else:
+                t0 = time.perf_counter()
+                ours = solve_batch(pg, cfg)
+                our_times.append(time.perf_counter() - t0)
+    assert plain_result is not None and ours is not None  # repeats >= 1 (argparse)
+    err_plain = float(graph.error(plain_result))
+    err_ours = float(ours.error_final)
+    row = Row(
+        dataset=name, dim="3D" if is3d else "2D", poses=pg.n_keyframes, edges=len(scan.edge_ids),
+        read_plain_s=read_plain, read_ours_s=read_ours, scan_s=scan_s,
+        rekey_s=max(read_ours - read_plain - scan_s, 0.0),
+        solve_plain_s=min(plain_times), solve_ours_s=min(our_times),
+        ratio=min(our_times) / min(plain_times),
+        iterations_plain=plain_its, iterations_ours=int(ours.iterations),
+        error_plain=err_plain, error_ours=err_ours,
+        error_rel_diff=abs(err_ours - err_plain) / max(abs(err_plain), 1e-300),
+    )
+    methods: tuple[InitMethod, ...] = ("given", "odometry", "chordal" if is3d else "lago")
+    for method in methods:
+        t0 = time.perf_counter()
+        values = initialize(pg, method)
+        init_s = time.perf_counter() - t0
+        res = solve_batch(pg, cfg, initial=values)
+        row.inits.append(InitRow(method, init_s, float(res.error_initial), float(res.error_final), int(res.iterations)))
+    best = min(r.error_final for r in row.inits)
+    row.lowest_init = "=".join(r.method for r in row.inits if r.error_final <= best * (1 + REL_TOL))
+    return row
+
+
+# --- output -----------------------------------------------------------------------------------------------------
+
+def _print_tables(rows: list[Row]) -> None:
+    print("\nsolve (best of repeats; plain = gtsam script, ours = fieldgraph solve_batch)")
+    head = (f"{'dataset':15s} {'dim':3s} {'poses':>6s} {'edges':>6s} {'read plain':>10s} {'read ours':>10s} "
+            f"{'plain s':>8s} {'ours s':>8s} {'ratio':>6s} {'it p/o':>7s} {'error plain':>14s} {'error ours':>14s} "
+            f"{'rel diff':>8s}  ok")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        ok = "yes" if r.error_rel_diff <= REL_TOL and r.ratio <= TARGET_RATIO else (
+            "ERR" if r.error_rel_diff > REL_TOL else "SLOW")
+        print(f"{r.dataset:15s} {r.dim:3s} {r.poses:6d} {r.edges:6d} {r.read_plain_s * 1e3:8.1f}ms "
+              f"{r.read_ours_s * 1e3:8.1f}ms {r.solve_plain_s:8.3f} {r.solve_ours_s:8.3f} {r.ratio:6.3f} "
+              f"{r.iterations_plain:3d}/{r.iterations_ours:<3d} {r.error_plain:14.6f} {r.error_ours:14.6f} "
+              f"{r.error_rel_diff:8.1e}  {ok}")
+    print(f"target: ours/plain <= {TARGET_RATIO:.2f}, final errors equal within {REL_TOL:g} relative")
+    print("read ours = text + pre-scan + gtsam.readG2o + re-key; of which pre-scan / re-key: "
+          + ", ".join(f"{r.dataset} {r.scan_s * 1e3:.0f}/{r.rekey_s * 1e3:.0f}ms" for r in rows))
+    print("\nfinal error by initialization (ours, solve_batch from each)")
+    head = f"{'dataset':15s} {'init':9s} {'init s':>8s} {'error initial':>15s} {'error final':>14s} {'iters':>5s}"
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        for i in r.inits:
+            print(f"{r.dataset:15s} {i.method:9s} {i.init_s:8.3f} {i.error_initial:15.6g} {i.error_final:14.6f} "
+                  f"{i.iterations:5d}")
+        print(f"{'':15s} lowest: {r.lowest_init}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--datasets", default=",".join(DATASETS),
+                    help=f"comma-separated subset of {','.join(DATASETS)}")
+    ap.add_argument("--repeats", type=int, default=3, help="timed solves per side (best is kept)")
+    ap.add_argument("--json", type=Path, help="write every number to this JSON file")
+    args = ap.parse_args(argv)
+    names = [n.strip() for n in args.datasets.split(",") if n.strip()]
+    unknown = [n for n in names if n not in DATASETS]
+    if unknown or not names:
+        ap.error(f"unknown dataset(s) {','.join(unknown) or '(none given)'}; expected some of {','.join(DATASETS)}")
+    if args.repeats < 1:
+        ap.error("--repeats must be >= 1")
+    if not SESYNC.is_dir():
+        print(f"pose_graph bench: data not found at {SESYNC}", file=sys.stderr)
+        return 2
+
+    params = plain_params()
+    print(f"gtsam {version('gtsam')}, python {platform.python_version()}, {os.cpu_count()} CPUs, data {SESYNC}")
+    print("LM params (both sides): " + ", ".join(f"{k}={v}" for k, v in params_dict(params).items()))
+    print(f"iteration cap: {MAX_ITERATIONS} on every dataset (none is capped lower)")
+    rows = []
+    t0 = time.perf_counter()
+    for name in names:
+        rows.append(run_dataset(name, args.repeats, params))
+        print(f"  {name}: done ({time.perf_counter() - t0:.1f}s)", flush=True)
+    _print_tables(rows)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        out = {"gtsam": version("gtsam"), "cpus": os.cpu_count(), "lm_params": params_dict(params),
+               "repeats": args.repeats, "target_ratio": TARGET_RATIO, "rel_tol": REL_TOL,
+               "datasets": [asdict(r) for r in rows]}
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    bad = [r.dataset for r in rows if r.error_rel_diff > REL_TOL]
+    if bad:
+        print(f"final errors differ beyond {REL_TOL:g}: {', '.join(bad)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
