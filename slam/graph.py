@@ -159,6 +159,25 @@ class PoseGraph:
     def poses(self, values: gtsam.Values) -> NDArrayF:
         """``T_world_base`` (N,4,4) of every keyframe in ``values``, in keyframe order."""
         idx = self.keyframe_indices()
+        n = len(idx)
+        if values.size() == n and idx == list(range(n)):
+            # Fast path: only keyframes in the values, so gtsam's extractors return them in key order.
+            if self.is3d:
+                a = np.asarray(gtsam.utilities.extractPose3(values), dtype=np.float64)
+                if len(a) == n:
+                    out = np.tile(np.eye(4), (n, 1, 1))
+                    # extractPose3 rows: R row-major (r00 r01 r02 r10 ...) then t.
+                    out[:, :3, :3] = a[:, :9].reshape(n, 3, 3)
+                    out[:, :3, 3] = a[:, 9:]
+                    return out
+            else:
+                a = np.asarray(gtsam.utilities.extractPose2(values), dtype=np.float64)
+                if len(a) == n:
+                    out = np.tile(np.eye(4), (n, 1, 1))
+                    c, s_ = np.cos(a[:, 2]), np.sin(a[:, 2])
+                    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, -s_, s_, c
+                    out[:, 0, 3], out[:, 1, 3] = a[:, 0], a[:, 1]
+                    return out
         if self.is3d:
             return np.stack([values.atPose3(key(i)).matrix() for i in idx]).astype(np.float64)
         return np.stack([se3.pose2_to_T(values.atPose2(key(i))) for i in idx])

@@ -177,7 +177,7 @@ def solve_batch(pg: PoseGraph, config: BatchConfig | None = None, initial: gtsam
             break
         excluded.update(new)
     use = [n for n in idx if n not in excluded]
-    final_graph = _graph_for(pg, use, BatchConfig())
+    final_graph = pg.graph if len(use) == len(pg) else _graph_for(pg, use, BatchConfig())
     return SmootherResult(
         name="batch" if cfg.robust == "none" else "batch_gnc",
         values=values, poses=_poses(pg, values), stamps=pg.stamps_array(),
