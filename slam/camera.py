@@ -158,7 +158,12 @@ class Rig:
             if "T_base_cam" not in c:
                 raise CalibrationError(f"{w}: missing T_base_cam")
             baseline = c.get("baseline_m")
-            if kind == "stereo" and (baseline is None or float(baseline) <= 0):
+            if baseline is not None:
+                try:
+                    baseline = float(baseline)
+                except (TypeError, ValueError):
+                    raise CalibrationError(f"{w}.baseline_m: expected a number in metres, got {baseline!r}") from None
+            if kind == "stereo" and (baseline is None or baseline <= 0):
                 raise CalibrationError(f"{w}.baseline_m: a stereo camera needs baseline_m > 0, got {baseline!r}")
             cams[name] = RigCamera(
                 name, kind, model, parse_transform(c["T_base_cam"], f"{w}.T_base_cam"),

@@ -66,6 +66,10 @@ class GnssConfig:
     """A fix farther than this (s) from both neighbouring keyframes is rejected (``no_keyframe``)."""
 
     def __post_init__(self) -> None:
+        if self.robust not in ("none", "huber", "cauchy", "tukey"):
+            raise ConfigError(f"gnss.robust must be one of none|huber|cauchy|tukey, got {self.robust!r}")
+        if not (np.isfinite(self.robust_k) and self.robust_k > 0):
+            raise ConfigError(f"gnss.robust_k must be > 0 sigmas, got {self.robust_k}")
         if self.min_fix not in FIX_TYPES:
             raise ConfigError(f"gnss.min_fix must be one of {'|'.join(FIX_TYPES)}, got {self.min_fix!r}")
         for name, table in (("sigma_floor_m", self.sigma_floor_m), ("sigma_default_m", self.sigma_default_m)):

@@ -22,7 +22,10 @@ MIN_SIGMA = 1e-6
 
 
 def _vec3(x: npt.ArrayLike, name: str) -> NDArrayF:
-    v = np.broadcast_to(np.asarray(x, dtype=np.float64), (3,)).copy()
+    a = np.asarray(x, dtype=np.float64).reshape(-1)
+    if a.size not in (1, 3):
+        raise ConfigError(f"{name}: expected 1 or 3 sigmas, got {a.size}")
+    v = np.broadcast_to(a, (3,)).copy()
     if not np.all(np.isfinite(v)) or np.any(v < MIN_SIGMA):
         raise ConfigError(f"{name}: sigmas must be finite and >= {MIN_SIGMA}, got {v.tolist()}")
     return v
@@ -55,6 +58,10 @@ def robust(base: gtsam.noiseModel.Base, kind: RobustKind, k: float) -> gtsam.noi
     """Wrap ``base`` in an M-estimator (threshold ``k`` in sigmas of the whitened error)."""
     if kind == "none":
         return base
+    if kind not in ("huber", "cauchy", "tukey"):
+        raise ConfigError(f"robust kernel must be one of none|huber|cauchy|tukey, got {kind!r}")
+    if not (np.isfinite(k) and k > 0):
+        raise ConfigError(f"robust kernel threshold must be a finite number > 0 sigmas, got {k}")
     kinds: dict[str, Any] = {
         "huber": gtsam.noiseModel.mEstimator.Huber,
         "cauchy": gtsam.noiseModel.mEstimator.Cauchy,

@@ -153,7 +153,8 @@ class WheelOdometry:
             i0 = max(int(np.searchsorted(t, t0, side="right")) - 1, 0)
             i1 = int(np.searchsorted(t, t1, side="left"))
             knots = np.concatenate([[t0], t[i0 + 1:i1], [t1]])
-            if np.max(np.diff(knots)) > self.max_gap_s:
+            # Gaps are measured from the record in force at t0, not from t0 itself.
+            if np.max(np.diff(np.concatenate([[t[i0]], knots[1:]]))) > self.max_gap_s:
                 out.append(None)
                 continue
             x = y = th = 0.0

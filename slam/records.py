@@ -73,7 +73,7 @@ WHEEL_COLUMNS = ["stamp", "vx", "vy", "wz"]
 def _read_csv_rows(path: Path, columns: list[str]) -> list[tuple[int, dict[str, str]]]:
     if not path.is_file():
         raise DatasetError(f"{path}: no such file")
-    with path.open(newline="") as f:
+    with path.open(newline="", encoding="utf-8-sig") as f:
         reader = csv.DictReader(f)
         header = [h.strip() for h in (reader.fieldnames or [])]
         missing = [c for c in columns if c not in header]
@@ -82,7 +82,8 @@ def _read_csv_rows(path: Path, columns: list[str]) -> list[tuple[int, dict[str, 
                 f"{path} line 1: header must contain {','.join(columns)}; missing {','.join(missing)}"
             )
         reader.fieldnames = header
-        return [(i, row) for i, row in enumerate(reader, start=2)]
+        # reader.line_num is the physical line just read (DictReader skips blank lines).
+        return [(reader.line_num, row) for row in reader]
 
 
 def _num(row: dict[str, str], key: str, path: Path, lineno: int) -> float:
@@ -96,11 +97,11 @@ def _num(row: dict[str, str], key: str, path: Path, lineno: int) -> float:
     return x
 
 
-def _check_increasing(stamps: Sequence[float], path: Path, first_line: int = 2) -> None:
+def _check_increasing(stamps: Sequence[float], path: Path, linenos: Sequence[int]) -> None:
     for i in range(1, len(stamps)):
         if stamps[i] <= stamps[i - 1]:
             raise DatasetError(
-                f"{path} line {first_line + i} field stamp: stamps must be strictly increasing, "
+                f"{path} line {linenos[i]} field stamp: stamps must be strictly increasing, "
                 f"got {stamps[i]!r} after {stamps[i - 1]!r}"
             )
 
@@ -109,7 +110,8 @@ def read_gnss_csv(path: str | os.PathLike[str]) -> list[GnssFix]:
     """Read ``gnss.csv`` (stamp,lat,lon,alt,fix,sigma_h,sigma_v). Raises DatasetError on bad rows."""
     p = Path(path)
     fixes: list[GnssFix] = []
-    for lineno, row in _read_csv_rows(p, GNSS_COLUMNS):
+    rows = _read_csv_rows(p, GNSS_COLUMNS)
+    for lineno, row in rows:
         fix = (row.get("fix") or "").strip()
         if fix not in FIX_TYPES:
             raise DatasetError(f"{p} line {lineno} field fix: must be one of {'|'.join(FIX_TYPES)}, got {fix!r}")
@@ -122,7 +124,7 @@ def read_gnss_csv(path: str | os.PathLike[str]) -> list[GnssFix]:
             if vals[k] < 0:
                 raise DatasetError(f"{p} line {lineno} field {k}: must be >= 0 metres, got {vals[k]}")
         fixes.append(GnssFix(vals["stamp"], vals["lat"], vals["lon"], vals["alt"], fix, vals["sigma_h"], vals["sigma_v"]))  # type: ignore[arg-type]
-    _check_increasing([f.stamp for f in fixes], p)
+    _check_increasing([f.stamp for f in fixes], p, [n for n, _ in rows])
     return fixes
 
 
@@ -137,8 +139,9 @@ def write_gnss_csv(path: str | os.PathLike[str], fixes: Sequence[GnssFix]) -> No
 def read_wheel_csv(path: str | os.PathLike[str]) -> list[WheelOdom]:
     """Read ``wheel.csv`` (stamp,vx,vy,wz)."""
     p = Path(path)
-    out = [WheelOdom(*(_num(row, k, p, lineno) for k in WHEEL_COLUMNS)) for lineno, row in _read_csv_rows(p, WHEEL_COLUMNS)]
-    _check_increasing([w.stamp for w in out], p)
+    rows = _read_csv_rows(p, WHEEL_COLUMNS)
+    out = [WheelOdom(*(_num(row, k, p, lineno) for k in WHEEL_COLUMNS)) for lineno, row in rows]
+    _check_increasing([w.stamp for w in out], p, [n for n, _ in rows])
     return out
 
 

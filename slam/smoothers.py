@@ -345,8 +345,9 @@ def _run_online(pg: PoseGraph, smoother: Any, gate_p: float,
                 rejected.append(rej)
                 run = held.setdefault(src, [])
                 run.append((n, r, rej))
-                if lockout_n > 0 and len(run) >= lockout_n and _consistent(pg, run) and all(
-                        index_of(kk) in window_set or index_of(kk) == k or not fixed_lag for m, _, _ in run for kk in pg.factors[m].keys):
+                alive = all(not fixed_lag or index_of(kk) in window_set or index_of(kk) == k
+                            for m, _, _ in run for kk in pg.factors[m].keys)
+                if lockout_n > 0 and len(run) >= lockout_n and alive and _consistent(pg, run):
                     # Gate lock-out: consecutive, mutually consistent measurements all disagree with the
                     # estimate, so the estimate is what is wrong (drift after an outage, not multipath).
                     undone = {id(x[2]) for x in run}

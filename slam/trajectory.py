@@ -38,16 +38,20 @@ class Trajectory:
             )
 
     # --- checks -----------------------------------------------------------------------------------
-    def check(self, name: str = "trajectory") -> Trajectory:
-        """Validate finiteness, orthonormal rotations and strictly increasing stamps; return self."""
+    def check(self, name: str = "trajectory", linenos: npt.ArrayLike | None = None) -> Trajectory:
+        """Validate finiteness, orthonormal rotations and strictly increasing stamps; return self.
+
+        ``linenos`` (one per pose) lets the message name the file line instead of the pose index.
+        """
         if not np.all(np.isfinite(self.stamps)):
             raise DatasetError(f"{name}: stamps contain NaN or inf")
         d = np.diff(self.stamps)
         if np.any(d <= 0):
             i = int(np.where(d <= 0)[0][0])
+            where = f"pose {i + 1}" if linenos is None else f"line {int(np.asarray(linenos)[i + 1])}"
             raise DatasetError(
-                f"{name}: stamps must be strictly increasing; pose {i + 1} has stamp "
-                f"{self.stamps[i + 1]!r} after {self.stamps[i]!r}"
+                f"{name} {where} field timestamp: stamps must be strictly increasing, got "
+                f"{float(self.stamps[i + 1]):.9f} after {float(self.stamps[i]):.9f}"
             )
         try:
             se3.check_transforms(self.poses, name=name, tol=1e-4)
@@ -129,7 +133,8 @@ class Trajectory:
         traj = reader(text, str(p))
         if len(traj) == 0:
             raise DatasetError(f"{p}: no poses found")
-        return traj.check(str(p))
+        linenos = [n for n, _ in _data_lines(text)]
+        return traj.check(str(p), linenos if len(linenos) == len(traj) else None)
 
     def write(self, path: str | os.PathLike[str], fmt: TrajectoryFormat = "tum") -> None:
         """Write atomically in TUM (stamp tx ty tz qx qy qz qw), KITTI (3x4 rows) or EuRoC CSV."""
@@ -170,6 +175,9 @@ def _data_lines(text: str) -> Iterable[tuple[int, str]]:
 
 def guess_format(text: str, path: object = "trajectory") -> TrajectoryFormat:
     """Recognize TUM (8 columns), KITTI (12 columns) or EuRoC (comma-separated, ns stamps, >= 8)."""
+    head = text.lstrip()[:200]
+    if head.startswith("#") and "[ns]" in head.splitlines()[0]:
+        return "euroc"
     for lineno, line in _data_lines(text):
         if "," in line:
             cols = [c.strip() for c in line.split(",")]
@@ -178,7 +186,7 @@ def guess_format(text: str, path: object = "trajectory") -> TrajectoryFormat:
             except ValueError:
                 first = 0.0
             # EuRoC stamps are integer nanoseconds (> 1e12); a comma-separated TUM file has seconds.
-            if len(cols) >= 8 and first > 1e12:
+            if (len(cols) >= 8 and first > 1e12) or len(cols) > 8:
                 return "euroc"
             if len(cols) == 8:
                 return "tum"

@@ -13,8 +13,8 @@ DATA = ROOT.parent / "shared" / "data"
 def small_block():  # type: ignore[no-untyped-def]
     from eval.world import BlockConfig
 
-    # 3 rows x 20 m: two corridors up and back, ~150 s of driving; the net over the last row.
-    return BlockConfig(n_rows=3, row_length_m=20.0, net_rows=(2, 2), qr_rows=(0,))
+    # 3 rows x 20 m: two corridors up and back, ~150 s of driving; the net over the second corridor.
+    return BlockConfig(n_rows=3, row_length_m=20.0, net_rows=(1, 2), qr_rows=(0,))
 
 
 def small_sim():  # type: ignore[no-untyped-def]
