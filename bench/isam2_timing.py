@@ -53,7 +53,7 @@ def main() -> None:
     rows = [measure("demo block (8 x 60 m)", BlockConfig(), 0.5)]
     if not args.skip_large:
         large = BlockConfig(n_rows=args.large_rows, row_length_m=args.large_length, net_rows=(4, 11))
-        rows.append(measure(f"large block ({args.large_rows} x {args.large_length:.0f} m)", large, 0.4))
+        rows.append(measure(f"large block ({args.large_rows} x {args.large_length:.0f} m)", large, 0.39))
     hdr = f"{'case':<28} {'keyframes':>9} {'factors':>8} {'iSAM2 med ms':>12} {'p99 ms':>8} {'max ms':>8} " \
           f"{'iSAM2 tot s':>11} {'batch tot s':>11} {'batch ms/kf':>11} {'iSAM2-batch m':>13}"
     print(hdr)

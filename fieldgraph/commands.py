@@ -64,7 +64,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def _fmt_summary(summary: Any) -> str:
     d = summary.as_dict() if hasattr(summary, "as_dict") else dict(summary.__dict__)
     keys = [k for k in ("path_length_m", "duration_s", "n_gnss", "fixes_by_type", "n_outliers") if k in d]
-    return ", ".join(f"{k}={d[k]}" for k in keys)
+    def fmt(v: Any) -> str:
+        return f"{v:.1f}" if isinstance(v, float) else str(v)
+
+    return ", ".join(f"{k}={fmt(d[k])}" for k in keys)
 
 
 def cmd_optimize(args: argparse.Namespace) -> int:

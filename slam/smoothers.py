@@ -150,20 +150,22 @@ def solve_batch(pg: PoseGraph, config: BatchConfig | None = None, initial: gtsam
         idx = list(indices)
     else:
         idx = list(range(len(pg))) if sources is None else _enabled_indices(pg, sources)
-    gated = [n for n in idx if pg.factors[n].source in GATED_SOURCES]
+    gating = cfg.gate_rounds > 0 and cfg.gate_p < 1.0
+    gated = [n for n in idx if pg.factors[n].source in GATED_SOURCES] if gating else []
     rejected: list[Rejection] = []
     excluded: set[int] = set()
     values = values0
     iterations = 0
     error_initial = float("nan")
+    error_final = float("nan")
     for round_ in range(cfg.gate_rounds + 1):
-        use = [n for n in idx if n not in excluded]
+        use = [n for n in idx if n not in excluded] if excluded else idx
         graph = pg.graph if (len(use) == len(pg) and cfg.robust == "none") else _graph_for(pg, use, cfg)
         if round_ == 0:
             error_initial = float(graph.error(values0))
-        values, its = _optimize(pg, graph, use, values, cfg)
+        values, its, error_final = _optimize(pg, graph, use, values, cfg)
         iterations += its
-        if round_ == cfg.gate_rounds or cfg.gate_p >= 1.0 or not gated:
+        if round_ == cfg.gate_rounds or not gated:
             break
         new = []
         for n in gated:
@@ -176,12 +178,14 @@ def solve_batch(pg: PoseGraph, config: BatchConfig | None = None, initial: gtsam
         if not new:
             break
         excluded.update(new)
-    use = [n for n in idx if n not in excluded]
-    final_graph = pg.graph if len(use) == len(pg) else _graph_for(pg, use, BatchConfig())
+    use = [n for n in idx if n not in excluded] if excluded else idx
+    if cfg.robust == "gnc":
+        # Report the error under the graph's own noise models, not GNC's final weights.
+        error_final = float(_graph_for(pg, use, BatchConfig()).error(values))
     return SmootherResult(
         name="batch" if cfg.robust == "none" else "batch_gnc",
         values=values, poses=_poses(pg, values), stamps=pg.stamps_array(),
-        error_initial=error_initial, error_final=float(final_graph.error(values)),
+        error_initial=error_initial, error_final=error_final,
         iterations=iterations, time_s=time.perf_counter() - t0, used=use, rejected=rejected,
     )
 
@@ -201,7 +205,8 @@ def _graph_for(pg: PoseGraph, use: Sequence[int], cfg: BatchConfig) -> gtsam.Non
 
 
 def _optimize(pg: PoseGraph, graph: gtsam.NonlinearFactorGraph, use: Sequence[int], values: gtsam.Values,
-              cfg: BatchConfig) -> tuple[gtsam.Values, int]:
+              cfg: BatchConfig) -> tuple[gtsam.Values, int, float]:
+    """Solve ``graph`` from ``values``; returns (values, iterations, final error of ``graph``)."""
     if cfg.robust == "gnc":
         params = gtsam.GncLMParams(_lm_params(cfg))
         inliers = [m for m, n in enumerate(use) if pg.factors[n].source not in GATED_SOURCES]
@@ -210,10 +215,11 @@ def _optimize(pg: PoseGraph, graph: gtsam.NonlinearFactorGraph, use: Sequence[in
         # Inlier threshold per factor on gtsam's error (0.5 chi2), at the gate quantile of 3 dof.
         gnc.setInlierCostThresholds(0.5 * _threshold(min(cfg.gate_p, 0.9999), 3))
         out = gnc.optimize()
-        return out, int(params.maxIterations)
+        # gtsam's GncLMOptimizer does not expose its iteration count: 0 means "not reported".
+        return out, 0, float("nan")
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(cfg))
     out = opt.optimize()
-    return out, int(opt.iterations())
+    return out, int(opt.iterations()), float(opt.error())
 
 
 # --- online -------------------------------------------------------------------------------------------
