@@ -86,6 +86,9 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     report = pipe.run()
     pipe.write(args.out, report)
     _print_variants(report)
+    if any(v.get("ate_alignment") == "se3" for v in report["variants"].values()):
+        print("note: no GNSS or tag factor in the graph, so the trajectory is in the odometry frame, not "
+              "georeferenced; its ATE is after SE(3) alignment")
     print(f"wrote {args.out}")
     return 0
 

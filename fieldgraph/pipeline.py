@@ -43,14 +43,18 @@ class Variant:
     info: dict[str, Any] = field(default_factory=dict)
 
 
-def ate_world(gt: Trajectory, est: Trajectory, zones: npt.NDArray[np.str_] | None = None) -> dict[str, Any]:
+def ate_world(gt: Trajectory, est: Trajectory, zones: npt.NDArray[np.str_] | None = None,
+              georeferenced: bool = True) -> dict[str, Any]:
     """ATE of ``est`` against ``gt`` in the world frame (no alignment: both are georeferenced), with
-    per-zone RMSE when ``zones`` (one label per estimate pose) is given."""
+    per-zone RMSE when ``zones`` (one label per estimate pose) is given. An estimate that is not
+    georeferenced (no GNSS or tag in its graph) is SE(3)-aligned first, and the output says so."""
     inside = (est.stamps >= gt.stamps[0]) & (est.stamps <= gt.stamps[-1])
     e = est[inside]
     g = gt.interpolate(e.stamps)
+    if not georeferenced:
+        e, _ = metrics.align(g, e, "se3")
     stats = metrics.ape(g, e, relation="trans")
-    out: dict[str, Any] = {"ape_trans_m": stats.as_dict()}
+    out: dict[str, Any] = {"ape_trans_m": stats.as_dict(), "ate_alignment": "none" if georeferenced else "se3"}
     if zones is not None:
         z = zones[inside]
         out["per_zone_rmse_m"] = {
@@ -214,7 +218,7 @@ class RunPipeline:
                 if len(r.update_times_s):
                     entry["update_time"] = _update_stats(r.update_times_s)
             if self.gt is not None:
-                entry.update(ate_world(self.gt, var.trajectory, zones))
+                entry.update(ate_world(self.gt, var.trajectory, zones, self._georeferenced(var)))
             rep["variants"][name] = entry
         if "fused_batch" in self.variants:
             b = self.variants["fused_batch"].trajectory
@@ -235,9 +239,17 @@ class RunPipeline:
         if self.gt is not None:
             rep["evaluation"] = metrics.evaluate(self.gt.interpolate(
                 np.clip(self.main.trajectory.stamps, self.gt.stamps[0], self.gt.stamps[-1])), self.main.trajectory,
-                align="none")
+                align="none" if self._georeferenced(self.main) else "se3")
         rep["gnss"] = _gnss_summary(self.inputs)
         return rep
+
+    def _georeferenced(self, var: Variant) -> bool:
+        """Is this estimate in ``world``? Baselines are by construction; a smoother only when its graph
+        held an absolute source (GNSS, tag, QR)."""
+        if var.result is None:
+            return True
+        absolute = {"gnss", "tag", "qr"}
+        return any(self.pg.factors[n].source in absolute for n in var.result.used)
 
     # --- outputs -----------------------------------------------------------------------------------------
     def write(self, out_dir: str | Path, report: dict[str, Any]) -> list[Path]:

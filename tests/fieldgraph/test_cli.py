@@ -91,3 +91,13 @@ def test_unknown_source_is_a_clear_error(small_runs: dict[str, Path], tmp_path: 
                                          capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["-q", "optimize", str(small_runs["open"]), "-o", str(tmp_path / "o"), "--sources", "gps"]) == 2
     assert "unknown source" in capsys.readouterr().err
+
+
+def test_ablation_without_gnss_is_evaluated_after_alignment(small_runs: dict[str, Path], tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "odo"
+    assert main(["-q", "optimize", str(small_runs["open"]), "-o", str(out), "--sources", "vo_front,vo_rear,wheel,prior",
+                 "--no-rerun"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["variants"]["fused_batch"]["ate_alignment"] == "se3"
+    assert "odometry frame" in capsys.readouterr().out
