@@ -1,1 +1,1 @@
-"""tags package."""
+"""AprilTag and QR detection, tag pose, surveyed tag map, error model, visual servo and alignment gate."""
