@@ -30,6 +30,10 @@ class OptimizeConfig:
     batch: BatchConfig = field(default_factory=BatchConfig)
     isam2: Isam2Config = field(default_factory=Isam2Config)
     fixed_lag: FixedLagConfig = field(default_factory=FixedLagConfig)
+    tags: Literal["none", "ungated", "gated"] = "gated"
+    """Tag/QR priors in the fused graph: none, every sighting (ungated), or only aligned ones (gated)."""
+    tag_ablation: bool = False
+    """Also solve odometry + tag priors (no GNSS) under each tag mode, for the ablation."""
     rerun: bool = True
     """Write ``recording.rrd``."""
     html: bool = True

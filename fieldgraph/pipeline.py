@@ -30,7 +30,8 @@ log = logging.getLogger(__name__)
 NDArrayF = npt.NDArray[np.float64]
 
 #: Variant names in reports, in display order.
-VARIANTS = ("fused_batch", "fused_batch_gnc", "fused_isam2", "fused_fixed_lag", "ekf", "gnss_only", "odometry_only")
+VARIANTS = ("fused_batch", "fused_batch_gnc", "fused_isam2", "fused_fixed_lag", "ekf", "gnss_only", "odometry_only",
+            "tags_none", "tags_ungated", "tags_gated")
 
 
 @dataclass
@@ -41,6 +42,10 @@ class Variant:
     trajectory: Trajectory
     result: SmootherResult | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    graph: PoseGraph | None = None
+    """The graph ``result`` solved, when it is not the run's main graph (ablations)."""
+    anchored: bool = False
+    """Anchored in ``world`` by construction (odometry chains started at the fused first pose)."""
 
 
 def ate_world(gt: Trajectory, est: Trajectory, zones: npt.NDArray[np.str_] | None = None,
@@ -117,6 +122,8 @@ class RunPipeline:
         self._optimize()
         if self.baselines:
             self._baselines()
+        if self.config.tag_ablation and self.sightings is not None:
+            self._tag_ablation()
         return self._evaluate()
 
     @property
@@ -136,6 +143,36 @@ class RunPipeline:
         t0 = time.perf_counter()
         self.pg, self.build_report = build_graph(self.inputs, self.config.graph)
         self.timings["build_s"] = time.perf_counter() - t0
+        self.sightings = None
+        self.tag_counts: dict[str, Any] = {}
+        if self.dataset.tags_yaml is not None and self.dataset.images("cam_front"):
+            from fieldgraph import tags_pipeline as tp
+
+            t0 = time.perf_counter()
+            self.tag_map = tp.load_map(self.dataset)
+            self.sightings = tp.detect_sightings(self.dataset, self.tag_map)
+            self.timings["tag_detection_s"] = time.perf_counter() - t0
+            self.tag_counts["main"] = self._add_tags(self.pg, self.config.tags)
+
+    def _add_tags(self, pg: PoseGraph, mode: str) -> dict[str, int]:
+        from fieldgraph import tags_pipeline as tp
+        from tags.priors import add_tag_priors
+
+        assert self.sightings is not None
+        cams = {n: c.T_base_cam for n, c in self.dataset.rig.cameras.items()}
+        return add_tag_priors(pg, self.sightings.sightings, self.tag_map, cams, mode,  # type: ignore[arg-type]
+                              tp.alignment_gate() if mode == "gated" else None, tp.error_model_cov())
+
+    def _tag_ablation(self) -> None:
+        """Odometry + tag priors, no GNSS, per tag mode (anchored like the odometry-only baseline)."""
+        ref = self.variants[f"fused_{self.smoothers[0]}"]
+        cfg = GraphConfig(**{**self.config.graph.__dict__, "sources": (*ODOMETRY_SOURCES, "prior", "tag", "qr")})
+        for mode in ("none", "ungated", "gated"):
+            pg, _ = build_graph(self.inputs, cfg, T_world_base0=ref.trajectory.poses[0])
+            counts = self._add_tags(pg, mode)
+            res = solve_batch(pg, self.config.batch)
+            self.variants[f"tags_{mode}"] = Variant(f"tags_{mode}", _traj(res), res, {"tag_priors": counts}, pg, True)
+            self.tag_counts[mode] = counts
         log.info("graph: %d keyframes, %d factors (%s)", self.pg.n_keyframes, len(self.pg),
                  ", ".join(f"{k} {v}" for k, v in self.pg.source_counts().items()))
 
@@ -209,12 +246,15 @@ class RunPipeline:
             entry: dict[str, Any] = dict(var.info)
             if var.result is not None:
                 r = var.result
+                g = var.graph or self.pg
                 entry.update({
                     "error_initial": r.error_initial, "error_final": r.error_final, "iterations": r.iterations,
                     "time_s": r.time_s, "n_factors_used": len(r.used),
-                    "residuals": self.pg.residual_report(r.values, r.used),
-                    "rejected": _rejections(r, self.pg),
+                    "residuals": g.residual_report(r.values, r.used),
+                    "rejected": _rejections(r, g),
                 })
+                if r.gate_recoveries:
+                    entry["gate_recoveries"] = r.gate_recoveries
                 if len(r.update_times_s):
                     entry["update_time"] = _update_stats(r.update_times_s)
             if self.gt is not None:
@@ -241,15 +281,18 @@ class RunPipeline:
                 np.clip(self.main.trajectory.stamps, self.gt.stamps[0], self.gt.stamps[-1])), self.main.trajectory,
                 align="none" if self._georeferenced(self.main) else "se3")
         rep["gnss"] = _gnss_summary(self.inputs)
+        if self.sightings is not None:
+            rep["tags"] = {"mode": self.config.tags, "detection": self.sightings.as_dict(), "priors": self.tag_counts}
         return rep
 
     def _georeferenced(self, var: Variant) -> bool:
         """Is this estimate in ``world``? Baselines are by construction; a smoother only when its graph
         held an absolute source (GNSS, tag, QR)."""
-        if var.result is None:
+        if var.result is None or var.anchored:
             return True
         absolute = {"gnss", "tag", "qr"}
-        return any(self.pg.factors[n].source in absolute for n in var.result.used)
+        pg = var.graph or self.pg
+        return any(pg.factors[n].source in absolute for n in var.result.used)
 
     # --- outputs -----------------------------------------------------------------------------------------
     def write(self, out_dir: str | Path, report: dict[str, Any]) -> list[Path]:

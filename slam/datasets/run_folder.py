@@ -56,6 +56,25 @@ class RunFolder:
             out.append(CameraOdometry(name, Trajectory.read(p), self.rig.cameras[cam].T_base_cam))
         return out
 
+    def images(self, camera: str, stream: str = "left") -> list[tuple[float, Path]]:
+        """``cameras/<camera>/<stream>/<stamp_ns>.png`` in time order as (stamp s, path)."""
+        d = self.path / "cameras" / camera / stream
+        if not d.is_dir():
+            return []
+        out = []
+        for p in d.glob("*.png"):
+            try:
+                ns = int(p.stem)
+            except ValueError:
+                raise DatasetError(f"{p}: image names must be the stamp in integer nanoseconds") from None
+            out.append((ns * 1e-9, p))
+        return sorted(out)
+
+    @property
+    def tags_yaml(self) -> Path | None:
+        p = self.path / "tags.yaml"
+        return p if p.is_file() else None
+
     def inputs(self) -> GraphInputs:
         """Everything the graph builder needs."""
         wheel = self.wheel()

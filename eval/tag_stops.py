@@ -1,0 +1,192 @@
+"""Tag stops in the synthetic drive: the robot stops at the tags it passes and servoes to them.
+
+At every corridor entrance the robot faces the tags on the two row-end posts flanking it. Along the
+approach the first moment a tag is well in view of ``cam_front`` (the *first sighting*) the robot
+stops, runs the closed-loop visual servo (``eval.servo_sim.run_servo``: the camera sees the tag, the
+controller moves the base) to the stand-off pose, dwells there, backs out along the same poses and
+resumes the planned drive. :class:`SplicedPlan` inserts those excursions into a ``PathPlan`` so the
+whole sensor simulation (GNSS, VO, wheel, images) runs on the combined ground truth.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from eval.world import Pass, PathPlan, World
+from slam import se3
+
+NDArrayF = npt.NDArray[np.float64]
+
+
+@dataclass
+class Excursion:
+    """An inserted stop: at plan time ``t_plan`` the robot leaves the path for ``poses`` (N,4,4) at
+    relative times ``times`` (N,) from 0 (first = the departure pose, last = back at it)."""
+
+    t_plan: float
+    tag_id: int
+    times: NDArrayF
+    poses: NDArrayF
+    converged: bool
+    align_time_s: float
+    info: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1])
+
+
+def camera_view(T_world_cam: NDArrayF, T_world_tag: NDArrayF) -> tuple[float, float, float]:
+    """(distance m, bearing deg off the optical axis, view angle deg off the tag normal) of a tag."""
+    T_cam_tag = se3.inv(T_world_cam) @ T_world_tag
+    p = T_cam_tag[:3, 3]
+    dist = float(np.linalg.norm(p))
+    bearing = float(np.degrees(np.arccos(np.clip(p[2] / max(dist, 1e-9), -1.0, 1.0))))
+    n_cam = T_cam_tag[:3, 2]  # tag normal in the camera frame
+    view = float(np.degrees(np.arccos(np.clip(-n_cam @ (p / max(dist, 1e-9)), -1.0, 1.0))))
+    return dist, bearing, view
+
+
+def first_sightings(plan: PathPlan, world: World, T_base_cam: NDArrayF, max_dist_m: float = 3.0,
+                    min_dist_m: float = 0.4, max_bearing_deg: float = 30.0, max_view_deg: float = 60.0,
+                    lookback_s: float = 20.0, step_s: float = 0.1) -> list[tuple[float, int]]:
+    """For every pass, the first (time, tag id) before its start at which a tag at that corridor's
+    entrance is in view within the given distance and angles; passes with none are skipped."""
+    out: list[tuple[float, int]] = []
+    tags = {t.id: t for t in world.tags if t.family.startswith("tag")}
+    prev_end = 0.0
+    for p in plan.passes:
+        t0 = max(prev_end, p.t_start - lookback_s)
+        ts = np.arange(t0, p.t_start + 2.0, step_s)
+        T_wb = plan.sample(ts)
+        found = None
+        for t, T in zip(ts, T_wb):
+            T_wc = T @ T_base_cam
+            for tag in tags.values():
+                d, b, v = camera_view(T_wc, tag.T_world_tag)
+                if min_dist_m <= d <= max_dist_m and b <= max_bearing_deg and v <= max_view_deg:
+                    found = (float(t), tag.id)
+                    break
+            if found:
+                break
+        if found:
+            out.append(found)
+        prev_end = p.t_end
+    return out
+
+
+class SplicedPlan:
+    """A PathPlan with excursions inserted; same interface (``sample``, ``twist_base``, ``duration``,
+    ``passes``, ``world``), times in seconds from the start of the combined drive."""
+
+    def __init__(self, plan: PathPlan, excursions: list[Excursion]) -> None:
+        self.plan = plan
+        self.world = plan.world
+        self.excursions = sorted(excursions, key=lambda e: e.t_plan)
+        starts = []
+        shift = 0.0
+        for e in self.excursions:
+            starts.append(e.t_plan + shift)
+            shift += e.duration
+        self._starts = np.array(starts)
+        self._durs = np.array([e.duration for e in self.excursions])
+        self.duration = float(plan.duration + shift)
+        self.passes = [Pass(p.corridor, p.direction, float(self._to_combined(p.t_start)), float(self._to_combined(p.t_end)))
+                       for p in plan.passes]
+
+    def _to_combined(self, t_plan: float) -> float:
+        return t_plan + float(sum(e.duration for e in self.excursions if e.t_plan < t_plan))
+
+    def excursion_intervals(self) -> list[tuple[float, float, int]]:
+        """(start, end, tag id) of every excursion in combined time."""
+        return [(float(s), float(s + d), e.tag_id) for s, d, e in zip(self._starts, self._durs, self.excursions)]
+
+    def sample(self, t: npt.ArrayLike) -> NDArrayF:
+        t = np.clip(np.atleast_1d(np.asarray(t, dtype=np.float64)), 0.0, self.duration)
+        out = np.empty((len(t), 4, 4))
+        t_plan = t.copy()
+        inside = np.full(len(t), -1)
+        for i, (s, d) in enumerate(zip(self._starts, self._durs)):
+            t_plan[t >= s + d] -= d
+            m = (t >= s) & (t < s + d)
+            inside[m] = i
+        on_path = inside < 0
+        if on_path.any():
+            out[on_path] = self.plan.sample(t_plan[on_path])
+        for i in np.unique(inside[inside >= 0]):
+            m = inside == i
+            e = self.excursions[int(i)]
+            out[m] = _interp_poses(e.times, e.poses, t[m] - self._starts[int(i)])
+        return out
+
+    def twist_base(self, t: npt.ArrayLike, h: float = 1e-3) -> tuple[NDArrayF, NDArrayF]:
+        """Body velocity by central differences (as ``PathPlan.twist_base``)."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        tm, tp = np.clip(t - h, 0.0, self.duration), np.clip(t + h, 0.0, self.duration)
+        T_m, T_0, T_p = self.sample(tm), self.sample(t), self.sample(tp)
+        dt = np.maximum(tp - tm, 1e-12)[:, None]
+        lin = np.einsum("nji,nj->ni", T_0[:, :3, :3], T_p[:, :3, 3] - T_m[:, :3, 3]) / dt
+        R_rel = np.einsum("nji,njk->nik", T_m[:, :3, :3], T_p[:, :3, :3])
+        from scipy.spatial.transform import Rotation
+
+        ang = Rotation.from_matrix(R_rel).as_rotvec() / dt
+        return lin, ang
+
+
+def _interp_poses(times: NDArrayF, poses: NDArrayF, t: NDArrayF) -> NDArrayF:
+    from slam.trajectory import Trajectory
+
+    return Trajectory(times, poses).interpolate(np.clip(t, times[0], times[-1])).poses
+
+
+def make_excursion(t_plan: float, tag_id: int, T_world_base0: NDArrayF, approach_times: NDArrayF,
+                   approach_poses: NDArrayF, dwell_s: float, converged: bool, world: World) -> Excursion:
+    """Approach (servo output), dwell at the last pose, then back out along the approach in reverse.
+    Poses are put back on the terrain (height and ground normal), keeping the planar x, y, yaw."""
+    app_t = approach_times - approach_times[0]
+    T_end = approach_poses[-1]
+    t_dwell_end = app_t[-1] + dwell_s
+    back_t = t_dwell_end + (app_t[-1] - app_t[::-1])
+    times = np.concatenate([app_t, [t_dwell_end], back_t[1:]])
+    poses = np.concatenate([approach_poses, T_end[None], approach_poses[::-1][1:]])
+    keep = np.concatenate([[True], np.diff(times) > 1e-6])
+    times, poses = times[keep], poses[keep]
+    poses = on_terrain(poses, world)
+    poses[0] = T_world_base0
+    poses[-1] = T_world_base0
+    return Excursion(t_plan, tag_id, times, poses, converged, float(app_t[-1]))
+
+
+def on_terrain(poses: NDArrayF, world: World) -> NDArrayF:
+    """Keep x, y and heading; take height and the ground normal from the terrain (as the planner does)."""
+    xy = poses[:, :2, 3]
+    yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
+    n = world.terrain.normal(xy)
+    d = np.column_stack([np.cos(yaw), np.sin(yaw), np.zeros(len(yaw))])
+    x = d - np.sum(d * n, axis=1, keepdims=True) * n
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(n, x)
+    out = np.tile(np.eye(4), (len(poses), 1, 1))
+    out[:, :3, 0], out[:, :3, 1], out[:, :3, 2] = x, y, n
+    out[:, :2, 3] = xy
+    out[:, 2, 3] = world.terrain.height(xy)
+    return out
+
+
+ServoFn = Callable[[NDArrayF, int], tuple[NDArrayF, NDArrayF, bool]]
+"""(T_world_base0, tag id) -> (times (N,), T_world_base (N,4,4), converged): one closed-loop servo."""
+
+
+def plan_tag_stops(plan: PathPlan, world: World, T_base_cam: NDArrayF, servo: ServoFn,
+                   dwell_s: float = 2.0) -> SplicedPlan:
+    """Find the first sightings, run the servo from each, and splice the excursions into the plan."""
+    excursions = []
+    for t, tag_id in first_sightings(plan, world, T_base_cam):
+        T0 = plan.sample([t])[0]
+        times, poses, ok = servo(T0, tag_id)
+        excursions.append(make_excursion(t, tag_id, T0, times, poses, dwell_s, ok, world))
+    return SplicedPlan(plan, excursions)

@@ -1,0 +1,107 @@
+"""Tag sightings of a run: detect every tag and QR code in the camera images, estimate their poses,
+and hand them to the graph as priors (``tags.priors``) under the chosen mode."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from fieldgraph.progress import progress
+from slam.datasets import RunFolder
+from slam.errors import DatasetError
+from tags.priors import Sighting
+from tags.types import MapTag, Rejected
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SightingReport:
+    """What detection found in a run's images."""
+
+    sightings: list[Sighting] = field(default_factory=list)
+    n_images: int = 0
+    n_detections: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"n_images": self.n_images, "n_detections": self.n_detections, "n_sightings": len(self.sightings),
+                "rejected": self.rejected}
+
+
+def load_map(run: RunFolder) -> dict[int, MapTag]:
+    from tags.map import load_tag_map
+
+    if run.tags_yaml is None:
+        return {}
+    m = load_tag_map(run.tags_yaml, run.rig.datum)
+    return {t.tag_id: t for t in _tags_of(m)}
+
+
+def _tags_of(m: Any) -> list[MapTag]:
+    if isinstance(m, dict):
+        return list(m.values())
+    for attr in ("tags", "by_id"):
+        v = getattr(m, attr, None)
+        if isinstance(v, dict):
+            return list(v.values())
+        if isinstance(v, list):
+            return v
+    return list(m)
+
+
+def detect_sightings(run: RunFolder, tag_map: dict[int, MapTag], cameras: tuple[str, ...] = ("cam_front", "cam_rear"),
+                     backend: str = "apriltag3") -> SightingReport:
+    """Detect tags in every ``cameras/<cam>/left`` image and estimate their poses with the rig's intrinsics."""
+    from tags.detect import QrDetector, detect_image, make_detector
+    from tags.pose import estimate_pose
+
+    rep = SightingReport()
+    det = make_detector(backend)  # type: ignore[arg-type]
+    qr = QrDetector()
+    for cam in cameras:
+        if cam not in run.rig.cameras:
+            continue
+        model = run.rig.cameras[cam].model
+        images = run.images(cam, "left")
+        for stamp, path in progress(images, f"tags {cam}", total=len(images)):
+            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise DatasetError(f"{path}: cannot read image")
+            rep.n_images += 1
+            for d in detect_image(img, det, qr):
+                rep.n_detections += 1
+                if d.tag_id is None or d.tag_id not in tag_map:
+                    rep.rejected["unknown_tag"] = rep.rejected.get("unknown_tag", 0) + 1
+                    continue
+                res = estimate_pose(d.corners_px, tag_map[d.tag_id].size_m, model)
+                if isinstance(res, Rejected):
+                    rep.rejected[f"pose_{res.reason}"] = rep.rejected.get(f"pose_{res.reason}", 0) + 1
+                    continue
+                rep.sightings.append(Sighting(stamp, cam, d.tag_id, d.kind, res))
+    return rep
+
+
+def error_model_cov() -> Any:
+    """The fitted tag-pose covariance ``(distance_m, view_angle_deg) -> (6,6)``."""
+    from tags.error_model import load_default
+
+    model = load_default()
+    return model.cov
+
+
+def alignment_gate() -> Any:
+    from tags.error_model import load_default
+    from tags.servo import AlignmentGate
+
+    gate = AlignmentGate.from_error_model(load_default())
+    return gate.check
+
+
+def sighting_positions(run: RunFolder, rep: SightingReport, tag_map: dict[int, MapTag]) -> np.ndarray:
+    """World positions of the tags of every sighting (for plots)."""
+    return np.array([tag_map[s.tag_id].T_world_tag[:3, 3] for s in rep.sightings]).reshape(-1, 3)
