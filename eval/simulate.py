@@ -40,7 +40,8 @@ NDArrayB = npt.NDArray[np.bool_]
 Preset = Literal["open", "net", "net-multipath"]
 PRESETS: tuple[str, ...] = get_args(Preset)
 #: Random streams, spawned from SeedSequence(seed) in this order (never reorder: it changes every run).
-STREAMS = ("gnss_state", "gnss_error", "multipath", "vo_front", "vo_rear", "wheel")
+# New streams go at the end: SeedSequence children are fixed by index, so the others stay bit-identical.
+STREAMS = ("gnss_state", "gnss_error", "multipath", "vo_front", "vo_rear", "wheel", "tags")
 SIM_FORMAT = "fieldgraph.sim/1"
 #: Internal GNSS receiver states; ``outage`` becomes missing rows or ``fix=none`` rows.
 GNSS_STATES = ("fixed", "float", "single", "outage")
@@ -211,6 +212,26 @@ class WheelConfig:
 
 
 @dataclass(frozen=True)
+class TagSimConfig:
+    """Tag stops (visual servo to each tag at a corridor entrance) and camera frames of the tags."""
+
+    stops: bool = False
+    """Stop at the tags the robot passes and servo to them (closed loop, ``eval.servo_sim``)."""
+    render: bool = False
+    """Write ``cameras/cam_front/left/<stamp_ns>.png`` frames whenever a tag is in view."""
+    dwell_s: float = 2.0
+    """Time spent at the stand-off pose, seconds."""
+    path_rate_hz: float = 2.0
+    """Frame rate while driving with a tag in view, Hz."""
+    stop_rate_hz: float = 5.0
+    """Frame rate during a tag stop, Hz."""
+    max_render_dist_m: float = 4.0
+    """Frames are written only for tags closer than this, metres."""
+    servo_timeout_s: float = 30.0
+    """A servo that has not aligned by then gives up (the stop is still driven), seconds."""
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """Everything the simulation needs besides the block and the seed. SI units unless named."""
 
@@ -238,6 +259,7 @@ class SimConfig:
     vo: VoConfig = field(default_factory=VoConfig)
     wheel: WheelConfig = field(default_factory=WheelConfig)
     blackout: BlackoutConfig = field(default_factory=BlackoutConfig)
+    tags: TagSimConfig = field(default_factory=TagSimConfig)
 
     def __post_init__(self) -> None:
         for name in ("gt_rate_hz", "speed_mps", "turn_speed_mps", "turn_radius_m", "stereo_baseline_m"):
@@ -611,8 +633,15 @@ def simulate_run(run_dir: str | os.PathLike[str], seed: int = 0, preset: str = "
     # 1. world, rig and the ground-truth drive
     world = build_world(block, seed)
     rig = build_rig(sim, world)
-    plan = plan_path(world, speed_mps=sim.speed_mps, turn_speed_mps=sim.turn_speed_mps,
-                     turn_radius_m=sim.turn_radius_m)
+    plan: Any = plan_path(world, speed_mps=sim.speed_mps, turn_speed_mps=sim.turn_speed_mps,
+                          turn_radius_m=sim.turn_radius_m)
+    if sim.tags.stops:
+        from eval.tag_stops import plan_tag_stops, servo_function
+
+        cam = rig.cameras["cam_front"]
+        plan = plan_tag_stops(plan, world, cam.T_base_cam,
+                              servo_function(world, cam.model, cam.T_base_cam, rng["tags"], sim.tags.servo_timeout_s),
+                              sim.tags.dwell_s)
     t_gt = sample_times(plan.duration, sim.gt_rate_hz)
     t_end = float(t_gt[-1])
     gt = Trajectory(sim.start_stamp_s + t_gt, plan.sample(t_gt))
@@ -658,6 +687,12 @@ def simulate_run(run_dir: str | os.PathLike[str], seed: int = 0, preset: str = "
     summary = _summarize(preset, seed, gt, gnss, zones, len(outlier_idx), blackouts, sim, vo, wheel)
     _write(out, world, rig, gt, gnss, lla, vo, wheel, summary, blackouts, outlier_idx, jumps, preset, seed,
            block, sim)
+    if sim.tags.render:
+        from eval.tag_stops import render_tag_frames
+
+        cam = rig.cameras["cam_front"]
+        render_tag_frames(out / "cameras" / "cam_front" / "left", plan, world, cam.model, cam.T_base_cam,
+                          sim.start_stamp_s, sim.tags, rng["tags"])
     report("written", 1.0)
     logger.info("simulated %s run (seed %d): %.0f s, %.0f m, fixes %s", preset, seed, summary.duration_s,
                 summary.path_length_m, summary.fixes_by_type)

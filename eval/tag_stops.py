@@ -190,3 +190,81 @@ def plan_tag_stops(plan: PathPlan, world: World, T_base_cam: NDArrayF, servo: Se
         times, poses, ok = servo(T0, tag_id)
         excursions.append(make_excursion(t, tag_id, T0, times, poses, dwell_s, ok, world))
     return SplicedPlan(plan, excursions)
+
+
+_SERVO_CACHE: dict[tuple[object, ...], tuple[NDArrayF, NDArrayF, bool, dict[str, object]]] = {}
+
+
+def servo_function(world: World, camera: object, T_base_cam: NDArrayF, rng: np.random.Generator,
+                   timeout_s: float = 30.0) -> ServoFn:
+    """The closed-loop servo of ``eval.servo_sim`` as a :data:`ServoFn` for :func:`plan_tag_stops`."""
+    from eval.servo_sim import run_servo
+
+    tags = {t.id: t for t in world.tags}
+
+    def servo(T_world_base0: NDArrayF, tag_id: int) -> tuple[NDArrayF, NDArrayF, bool]:
+        tag = tags[tag_id]
+        # The same call from the same generator state gives the same run: the demo's presets share
+        # their drive, so each servo is simulated once per process and the generator is advanced
+        # exactly as the run would have advanced it.
+        k = (T_world_base0.tobytes(), tag_id, tag.T_world_tag.tobytes(), repr(rng.bit_generator.state), timeout_s)
+        if k not in _SERVO_CACHE:
+            res = run_servo(T_world_base0, tag.T_world_tag, tag_id, tag.size_m, camera, T_base_cam, rng,
+                            timeout_s=timeout_s, sensor="render")
+            _SERVO_CACHE[k] = (res.stamps - res.stamps[0], res.T_world_base, bool(res.converged), rng.bit_generator.state)
+        times, poses, ok, state = _SERVO_CACHE[k]
+        rng.bit_generator.state = state
+        return times.copy(), poses.copy(), ok
+
+    return servo
+
+
+def frame_times(plan: SplicedPlan | PathPlan, world: World, T_base_cam: NDArrayF, path_rate_hz: float,
+                stop_rate_hz: float, max_dist_m: float, max_bearing_deg: float = 40.0,
+                max_view_deg: float = 75.0) -> list[tuple[float, int]]:
+    """(time, tag id) of every camera frame to render: at ``stop_rate_hz`` during tag stops, at
+    ``path_rate_hz`` while driving whenever a tag is in view; the nearest visible tag per frame."""
+    stops = plan.excursion_intervals() if isinstance(plan, SplicedPlan) else []
+    t_path = np.arange(0.0, plan.duration, 1.0 / path_rate_hz)
+    t_stop = [np.arange(a, b, 1.0 / stop_rate_hz) for a, b, _ in stops]
+    in_stop = np.zeros(len(t_path), dtype=bool)
+    for a, b, _ in stops:
+        in_stop |= (t_path >= a) & (t_path < b)
+    ts = np.sort(np.concatenate([t_path[~in_stop], *t_stop])) if t_stop else t_path
+    T_wc = plan.sample(ts) @ T_base_cam
+    out = []
+    for t, T in zip(ts, T_wc):
+        best = None
+        for tag in world.tags:
+            d, b, v = camera_view(T, tag.T_world_tag)
+            if d <= max_dist_m and b <= max_bearing_deg and v <= max_view_deg and (best is None or d < best[0]):
+                best = (d, tag.id)
+        if best is not None:
+            out.append((float(t), best[1]))
+    return out
+
+
+def render_tag_frames(folder: object, plan: SplicedPlan | PathPlan, world: World, camera: object,
+                      T_base_cam: NDArrayF, start_stamp_s: float, cfg: object, rng: np.random.Generator) -> int:
+    """Render and write ``<stamp_ns>.png`` camera frames of the tags in view; returns how many."""
+    from pathlib import Path
+
+    import cv2
+
+    from eval.tag_render import render_tag
+
+    out = Path(str(folder))
+    out.mkdir(parents=True, exist_ok=True)
+    tags = {t.id: t for t in world.tags}
+    times = frame_times(plan, world, T_base_cam, cfg.path_rate_hz, cfg.stop_rate_hz,  # type: ignore[attr-defined]
+                        cfg.max_render_dist_m)  # type: ignore[attr-defined]
+    T_wc = plan.sample(np.array([t for t, _ in times])) @ T_base_cam if times else np.zeros((0, 4, 4))
+    for (t, tag_id), T in zip(times, T_wc):
+        tag = tags[tag_id]
+        T_cam_tag = se3.inv(T) @ tag.T_world_tag
+        gray, _ = render_tag(camera, T_cam_tag, tag_id, tag.size_m, rng)
+        ns = int(round((start_stamp_s + t) * 1e9))
+        tmp = out / f".{ns}.tmp.png"
+        cv2.imwrite(str(tmp), gray)
+        tmp.replace(out / f"{ns}.png")
+    return len(times)

@@ -62,6 +62,8 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("-o", "--out", type=Path, default=Path("demo_out"), help="output folder (default ./demo_out)")
     d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     d.add_argument("--presets", default="open,net,net-multipath", help="comma-separated presets to run")
+    d.add_argument("--tags", choices=["none", "ungated", "gated"], default="gated",
+                   help="how the fused graph uses tag sightings (default gated); the net preset reports all three")
     return p
 
 

@@ -38,6 +38,11 @@ def acceptance(reports: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
         a, b = _ate(reports["net"], "fused_batch"), _ate(reports["net-multipath"], "fused_batch")
         growth = b / a - 1.0
         check("net-multipath: fused ATE growth over net", growth, "<= 0.20", growth <= 0.20)
+    if "net" in reports and "tags_gated" in reports["net"]["variants"]:
+        r = reports["net"]
+        g, u, n = _ate(r, "tags_gated"), _ate(r, "tags_ungated"), _ate(r, "tags_none")
+        check("net, odometry + tags: gated gain over ungated (ATE)", 1.0 - g / u, ">= 0.30", 1.0 - g / u >= 0.30)
+        check("net, odometry + tags: gated gain over no tags (ATE)", 1.0 - g / n, ">= 0.50", 1.0 - g / n >= 0.50)
     for preset in ("net", "net-multipath"):
         if preset in reports:
             f, e = _ate(reports[preset], "fused_batch"), _ate(reports[preset], "ekf")
@@ -55,6 +60,14 @@ def format_table(reports: dict[str, dict[str, Any]], checks: dict[str, dict[str,
     lines = ["ATE RMSE (m), world frame, no alignment", f"{'preset':<15}" + "".join(f"{v:>17}" for v in variants)]
     for preset, r in reports.items():
         lines.append(f"{preset:<15}" + "".join(f"{_ate(r, v):>17.4f}" for v in variants))
+    tag_variants = ("tags_none", "tags_ungated", "tags_gated")
+    if any(v in r["variants"] for r in reports.values() for v in tag_variants):
+        lines.append("")
+        lines.append("odometry + tag priors, no GNSS: ATE RMSE (m)")
+        lines.append(f"{'preset':<15}" + "".join(f"{v:>17}" for v in tag_variants))
+        for preset, r in reports.items():
+            if "tags_gated" in r["variants"]:
+                lines.append(f"{preset:<15}" + "".join(f"{_ate(r, v):>17.4f}" for v in tag_variants))
     lines.append("")
     lines.append("acceptance")
     for name, c in checks.items():
@@ -63,9 +76,15 @@ def format_table(reports: dict[str, dict[str, Any]], checks: dict[str, dict[str,
 
 
 def run_demo(out: Path, presets: Sequence[str], seed: int = 0, config: OptimizeConfig | None = None,
-             log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
-    """Simulate, optimize, evaluate and report every preset into ``out``; returns the summary."""
-    from eval.simulate import PRESETS, simulate_run
+             log: Callable[[str], None] = lambda s: None, tags: str = "gated") -> dict[str, Any]:
+    """Simulate, optimize, evaluate and report every preset into ``out``; returns the summary.
+
+    The robot stops and servoes at the tags it passes; ``tags`` (none|ungated|gated) picks how the
+    fused graph uses their sightings, and the ``net`` preset also gets the odometry + tags ablation.
+    """
+    from dataclasses import replace
+
+    from eval.simulate import PRESETS, SimConfig, TagSimConfig, simulate_run
     from fieldgraph import report as report_mod
 
     bad = [p for p in presets if p not in PRESETS]
@@ -73,16 +92,18 @@ def run_demo(out: Path, presets: Sequence[str], seed: int = 0, config: OptimizeC
         from slam.errors import ConfigError
 
         raise ConfigError(f"--presets: unknown preset(s) {', '.join(bad)}; expected {', '.join(PRESETS)}")
-    cfg = config or OptimizeConfig()
+    cfg = replace(config or OptimizeConfig(), tags=tags)  # type: ignore[arg-type]
+    sim_cfg = SimConfig(tags=TagSimConfig(stops=True, render=True))
     reports: dict[str, dict[str, Any]] = {}
     arts = []
     t_all = time.perf_counter()
     for preset in presets:
         t0 = time.perf_counter()
         run_dir = out / "runs" / preset
-        sim = simulate_run(run_dir, seed=seed, preset=preset)
+        sim = simulate_run(run_dir, seed=seed, preset=preset, sim=sim_cfg)
         t_sim = time.perf_counter() - t0
-        pipe = RunPipeline(run_dir, cfg, smoothers=DEMO_SMOOTHERS, baselines=True)
+        pipe = RunPipeline(run_dir, replace(cfg, tag_ablation=preset == "net"), smoothers=DEMO_SMOOTHERS,
+                           baselines=True)
         rep = pipe.run()
         rep["simulation"] = sim.as_dict() if hasattr(sim, "as_dict") else dict(sim.__dict__)
         rep["timings_s"]["simulate_s"] = t_sim
