@@ -33,6 +33,7 @@ class Excursion:
     poses: NDArrayF
     converged: bool
     align_time_s: float
+    dwell_s: float = 0.0
     info: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -51,8 +52,8 @@ def camera_view(T_world_cam: NDArrayF, T_world_tag: NDArrayF) -> tuple[float, fl
     return dist, bearing, view
 
 
-def first_sightings(plan: PathPlan, world: World, T_base_cam: NDArrayF, max_dist_m: float = 3.0,
-                    min_dist_m: float = 0.4, max_bearing_deg: float = 30.0, max_view_deg: float = 60.0,
+def first_sightings(plan: PathPlan, world: World, T_base_cam: NDArrayF, max_dist_m: float = 1.6,
+                    min_dist_m: float = 0.4, max_bearing_deg: float = 40.0, max_view_deg: float = 60.0,
                     lookback_s: float = 20.0, step_s: float = 0.1) -> list[tuple[float, int]]:
     """For every pass, the first (time, tag id) before its start at which a tag at that corridor's
     entrance is in view within the given distance and angles; passes with none are skipped."""
@@ -104,6 +105,11 @@ class SplicedPlan:
     def excursion_intervals(self) -> list[tuple[float, float, int]]:
         """(start, end, tag id) of every excursion in combined time."""
         return [(float(s), float(s + d), e.tag_id) for s, d, e in zip(self._starts, self._durs, self.excursions)]
+
+    def dwell_intervals(self) -> list[tuple[float, float, int]]:
+        """(start, end, tag id) of the time spent at each stand-off pose, in combined time."""
+        return [(float(s + e.align_time_s), float(s + e.align_time_s + e.dwell_s), e.tag_id)
+                for s, e in zip(self._starts, self.excursions)]
 
     def sample(self, t: npt.ArrayLike) -> NDArrayF:
         t = np.clip(np.atleast_1d(np.asarray(t, dtype=np.float64)), 0.0, self.duration)
@@ -158,7 +164,7 @@ def make_excursion(t_plan: float, tag_id: int, T_world_base0: NDArrayF, approach
     poses = on_terrain(poses, world)
     poses[0] = T_world_base0
     poses[-1] = T_world_base0
-    return Excursion(t_plan, tag_id, times, poses, converged, float(app_t[-1]))
+    return Excursion(t_plan, tag_id, times, poses, converged, float(app_t[-1]), dwell_s)
 
 
 def on_terrain(poses: NDArrayF, world: World) -> NDArrayF:
@@ -222,11 +228,12 @@ def servo_function(world: World, camera: object, T_base_cam: NDArrayF, rng: np.r
 def frame_times(plan: SplicedPlan | PathPlan, world: World, T_base_cam: NDArrayF, path_rate_hz: float,
                 stop_rate_hz: float, max_dist_m: float, max_bearing_deg: float = 40.0,
                 max_view_deg: float = 75.0) -> list[tuple[float, int]]:
-    """(time, tag id) of every camera frame to render: at ``stop_rate_hz`` during tag stops, at
-    ``path_rate_hz`` while driving whenever a tag is in view; the nearest visible tag per frame."""
-    stops = plan.excursion_intervals() if isinstance(plan, SplicedPlan) else []
+    """(time, tag id) of every camera frame to render: at ``path_rate_hz`` whenever a tag is in view,
+    and at ``stop_rate_hz`` while the robot dwells at a stand-off pose; the nearest visible tag."""
+    stops = plan.dwell_intervals() if isinstance(plan, SplicedPlan) else []
     t_path = np.arange(0.0, plan.duration, 1.0 / path_rate_hz)
-    t_stop = [np.arange(a, b, 1.0 / stop_rate_hz) for a, b, _ in stops]
+    # Dwell frames start one period in, so the first is taken once the robot has settled.
+    t_stop = [np.arange(a + 1.0 / stop_rate_hz, b, 1.0 / stop_rate_hz) for a, b, _ in stops]
     in_stop = np.zeros(len(t_path), dtype=bool)
     for a, b, _ in stops:
         in_stop |= (t_path >= a) & (t_path < b)

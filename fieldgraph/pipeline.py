@@ -285,6 +285,26 @@ class RunPipeline:
             rep["tags"] = {"mode": self.config.tags, "detection": self.sightings.as_dict(), "priors": self.tag_counts}
         return rep
 
+    def _sighting_artifacts(self) -> dict[str, Any] | None:
+        """Every tag sighting with the base position it implies and what became of it (for rerun)."""
+        if self.sightings is None or not self.sightings.sightings:
+            return None
+        from tags.priors import base_prior
+
+        accepted = {round(f.stamp or 0.0, 6) for f in self.pg.factors if f.source in ("tag", "qr")}
+        rejected = {round(r.stamp, 6): r.reason for r in self.pg.rejected if r.source in ("tag", "qr")}
+        cams = {n: c.T_base_cam for n, c in self.dataset.rig.cameras.items()}
+        rows = []
+        for s in self.sightings.sightings:
+            tag = self.tag_map[s.tag_id]
+            T_wb, _ = base_prior(tag.T_world_tag, s.pose, cams[s.camera], np.eye(6))
+            key_ = round(s.stamp, 6)
+            status = "accepted" if key_ in accepted else rejected.get(key_, "not used")
+            rows.append((s.stamp, T_wb[:3, 3], tag.T_world_tag[:3, 3], s.tag_id, status))
+        return {"stamps": np.array([r[0] for r in rows]), "base_positions": np.array([r[1] for r in rows]),
+                "tag_positions": np.array([r[2] for r in rows]), "tag_ids": np.array([r[3] for r in rows]),
+                "status": np.array([r[4] for r in rows])}
+
     def _georeferenced(self, var: Variant) -> bool:
         """Is this estimate in ``world``? Baselines are by construction; a smoother only when its graph
         held an absolute source (GNSS, tag, QR)."""
@@ -332,6 +352,7 @@ class RunPipeline:
         if main.result is not None:
             rejected.update({r.stamp: r.reason for r in main.result.rejected if r.source == "gnss"})
         return {
+            "tag_sightings": self._sighting_artifacts(),
             "title": self.run_dir.name,
             "report": report,
             "groundtruth": self.gt,

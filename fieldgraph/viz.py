@@ -113,6 +113,8 @@ def log_artifacts(rec: rr.RecordingStream, artifacts: Mapping[str, Any]) -> None
     log_gnss(rec, stamps, _array(artifacts.get("gnss_enu")).reshape(-1, 3),
              np.asarray(artifacts.get("gnss_fix") if artifacts.get("gnss_fix") is not None else [], dtype=str).reshape(-1),
              artifacts.get("gnss_rejected") or {}, clock)
+    if artifacts.get("tag_sightings"):
+        log_tag_sightings(rec, artifacts["tag_sightings"], clock)
     if graph is not None and values is not None and len(graph):
         res = factor_residuals(graph, values)
         log_factors(rec, res)
@@ -188,6 +190,28 @@ def log_base(rec: rr.RecordingStream, traj: Trajectory, clock: _Clock) -> None:
     rec.send_columns("world/base", indexes=[clock.column(traj.stamps)],
                      columns=rr.Transform3D.columns(translation=traj.positions, quaternion=quat_xyzw))
     rec.log("world/base", rr.TransformAxes3D(0.6), static=True)
+
+
+def log_tag_sightings(rec: rr.RecordingStream, s: Mapping[str, Any], clock: _Clock) -> None:
+    """Tag sightings over time: the base position each one implies, at ``world/tags/sightings/accepted``
+    (became a prior) and ``.../rejected`` (labelled with the reason), with a ray to the tag."""
+    stamps = _array(s.get("stamps")).reshape(-1)
+    if len(stamps) == 0:
+        return
+    base = _array(s.get("base_positions")).reshape(-1, 3)
+    tag = _array(s.get("tag_positions")).reshape(-1, 3)
+    status = np.asarray(s.get("status"), dtype=str).reshape(-1)
+    ids = np.asarray(s.get("tag_ids")).reshape(-1)
+    for name, m, color in (("accepted", status == "accepted", (44, 160, 44)), ("rejected", status != "accepted", (214, 39, 40))):
+        if not m.any():
+            continue
+        labels = [f"tag {i}" if name == "accepted" else f"tag {i}: {r}" for i, r in zip(ids[m], status[m])]
+        rec.send_columns(f"world/tags/sightings/{name}", indexes=[clock.column(stamps[m])],
+                         columns=rr.Points3D.columns(positions=base[m], labels=labels))
+        rec.log(f"world/tags/sightings/{name}", rr.Points3D.from_fields(colors=[color], radii=0.06), static=True)
+        rec.send_columns(f"world/tags/rays/{name}", indexes=[clock.column(stamps[m])],
+                         columns=rr.LineStrips3D.columns(strips=[np.stack([b, t]) for b, t in zip(base[m], tag[m])]))
+        rec.log(f"world/tags/rays/{name}", rr.LineStrips3D.from_fields(colors=[color], radii=0.01), static=True)
 
 
 def log_gnss(rec: rr.RecordingStream, stamps: NDArrayF, enu: NDArrayF, fix: npt.NDArray[np.str_],

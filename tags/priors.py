@@ -34,6 +34,7 @@ from slam.errors import ConfigError
 from slam.gnss import attach
 from slam.graph import PoseGraph, key
 from slam.noise import RobustKind, robust
+from tags.pose import T_world_base_from_sighting, cov_base_from_sighting
 from tags.types import MapTag, TagPose
 
 NDArrayF = npt.NDArray[np.float64]
@@ -71,20 +72,10 @@ class PriorConfig:
 
 def base_prior(T_world_tag: NDArrayF, pose: TagPose, T_base_cam: NDArrayF, cov_cam_tag: NDArrayF
                ) -> tuple[NDArrayF, NDArrayF]:
-    """``T_world_base`` from a sighting and its covariance (6x6, GTSAM order, base tangent).
-
-    With ``T_cam_tag_true = T_cam_tag * Exp(xi)`` (the tangent of the tag pose),
-    ``T_world_base = T_world_tag @ inv(T_cam_tag) @ inv(T_base_cam)`` is perturbed on the right by
-    ``Exp(-Ad(inv(T_cam_tag @ ...)) xi)``; the covariance is transported by that adjoint.
-    """
-    T_cam_base = se3.inv(T_base_cam)
-    T_world_base = T_world_tag @ se3.inv(pose.T_cam_tag) @ T_cam_base
-    # inv(T_cam_tag Exp(xi)) = Exp(-xi) inv(T_cam_tag); T_wb' = T_wt Exp(-xi) T_tc T_cb
-    #   = T_wb Exp(-Ad(inv(T_tc T_cb)) xi)  with  T_tc T_cb = T_tag_base.
-    T_tag_base = se3.inv(pose.T_cam_tag) @ T_cam_base
-    Ad = np.asarray(se3.to_pose3(se3.inv(T_tag_base)).AdjointMap(), dtype=np.float64)
-    cov = Ad @ cov_cam_tag @ Ad.T
-    return T_world_base, 0.5 * (cov + cov.T)
+    """``T_world_base`` from a sighting and its covariance (6x6, GTSAM order, base tangent), from the
+    tag-pose covariance ``cov_cam_tag`` (see ``tags.pose.cov_base_from_sighting``)."""
+    return (T_world_base_from_sighting(T_world_tag, pose.T_cam_tag, T_base_cam),
+            cov_base_from_sighting(pose.T_cam_tag, T_base_cam, cov_cam_tag))
 
 
 def add_tag_priors(pg: PoseGraph, sightings: Sequence[Sighting], tag_map: dict[int, MapTag],
