@@ -205,8 +205,10 @@ def servo_function(world: World, camera: object, T_base_cam: NDArrayF, rng: np.r
                    timeout_s: float = 30.0) -> ServoFn:
     """The closed-loop servo of ``eval.servo_sim`` as a :data:`ServoFn` for :func:`plan_tag_stops`."""
     from eval.servo_sim import run_servo
+    from tags.servo import field_gate
 
     tags = {t.id: t for t in world.tags}
+    gate = field_gate()
 
     def servo(T_world_base0: NDArrayF, tag_id: int) -> tuple[NDArrayF, NDArrayF, bool]:
         tag = tags[tag_id]
@@ -215,8 +217,8 @@ def servo_function(world: World, camera: object, T_base_cam: NDArrayF, rng: np.r
         # exactly as the run would have advanced it.
         k = (T_world_base0.tobytes(), tag_id, tag.T_world_tag.tobytes(), repr(rng.bit_generator.state), timeout_s)
         if k not in _SERVO_CACHE:
-            res = run_servo(T_world_base0, tag.T_world_tag, tag_id, tag.size_m, camera, T_base_cam, rng,
-                            timeout_s=timeout_s, sensor="render")
+            res = run_servo(T_world_base0, tag.T_world_tag, tag_id, tag.size_m, camera, T_base_cam, rng,  # type: ignore[arg-type]
+                            timeout_s=timeout_s, sensor="render", gate=gate)
             _SERVO_CACHE[k] = (res.stamps - res.stamps[0], res.T_world_base, bool(res.converged), rng.bit_generator.state)
         times, poses, ok, state = _SERVO_CACHE[k]
         rng.bit_generator.state = state

@@ -119,8 +119,9 @@ class BlockConfig:
     """WGS84 latitude, longitude (degrees) and ellipsoidal height (metres) of the block origin."""
     tag_size_m: float = 0.16
     """AprilTag (tag36h11) black-border edge length, metres. One tag per row-end post, facing out."""
-    tag_height_m: float = 1.0
-    """Height of a tag or QR centre above the ground at its post, metres."""
+    tag_height_m: float = 0.65
+    """Height of a tag or QR centre above the ground at its post, metres: the height of cam_front
+    (0.65 m), so the robot can stand off on the tag normal (the visual-servo gate needs that)."""
     qr_rows: tuple[int, ...] = (0, 2, 4, 6)
     """Rows (0-based) carrying a QR code on their middle post, facing the corridor on the +y side."""
     qr_size_m: float = 0.20

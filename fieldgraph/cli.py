@@ -58,6 +58,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="KITTI drift segment lengths in m, comma-separated (default 100..800, or 10..80 on short runs)")
     e.add_argument("--json", type=Path, default=None, help="write the results as JSON")
 
+    from fieldgraph.tags_cmd import add_tags_parser
+
+    add_tags_parser(sub)
+
     d = sub.add_parser("demo", help="simulate the synthetic orchard, optimize, evaluate and report")
     d.add_argument("-o", "--out", type=Path, default=Path("demo_out"), help="output folder (default ./demo_out)")
     d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")

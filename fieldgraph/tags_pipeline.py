@@ -95,10 +95,11 @@ def error_model_cov() -> Any:
 
 
 def alignment_gate() -> Any:
+    """The alignment gate: the fitted model's, never looser than the field gate (``tags.servo.field_gate``)."""
     from tags.error_model import load_default
-    from tags.servo import AlignmentGate
+    from tags.servo import AlignmentGate, field_gate
 
-    gate = AlignmentGate.from_error_model(load_default())
+    gate = AlignmentGate.from_error_model(load_default(), servo_gate=field_gate())
     return gate.check
 
 
