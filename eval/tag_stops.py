@@ -242,9 +242,11 @@ def frame_times(plan: SplicedPlan | PathPlan, world: World, T_base_cam: NDArrayF
     ts = np.sort(np.concatenate([t_path[~in_stop], *t_stop])) if t_stop else t_path
     T_wc = plan.sample(ts) @ T_base_cam
     out = []
+    # The renderer draws AprilTags; QR codes are not rendered yet.
+    apriltags = [t for t in world.tags if t.family.startswith("tag")]
     for t, T in zip(ts, T_wc):
         best = None
-        for tag in world.tags:
+        for tag in apriltags:
             d, b, v = camera_view(T, tag.T_world_tag)
             if d <= max_dist_m and b <= max_bearing_deg and v <= max_view_deg and (best is None or d < best[0]):
                 best = (d, tag.id)

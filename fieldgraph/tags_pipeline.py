@@ -3,6 +3,7 @@ and hand them to the graph as priors (``tags.priors``) under the chosen mode."""
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -17,6 +18,7 @@ from tags.priors import Sighting
 from tags.types import MapTag, Rejected
 
 log = logging.getLogger(__name__)
+_DETECTIONS: dict[tuple[str, str], list[Any]] = {}
 
 
 @dataclass
@@ -69,13 +71,19 @@ def detect_sightings(run: RunFolder, tag_map: dict[int, MapTag], cameras: tuple[
         model = run.rig.cameras[cam].model
         images = run.images(cam, "left")
         for stamp, path in progress(images, f"tags {cam}", total=len(images)):
-            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-            if img is None:
-                raise DatasetError(f"{path}: cannot read image")
+            data = path.read_bytes()
+            # Identical frames (the demo's presets share their drive) are detected once per process.
+            ck = (hashlib.sha1(data).hexdigest(), backend)
+            if ck not in _DETECTIONS:
+                img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+                if img is None:
+                    raise DatasetError(f"{path}: cannot read image")
+                _DETECTIONS[ck] = detect_image(img, det, qr)
             rep.n_images += 1
-            for d in detect_image(img, det, qr):
+            for d in _DETECTIONS[ck]:
                 rep.n_detections += 1
-                if d.tag_id is None or d.tag_id not in tag_map:
+                tag = tag_map.get(d.tag_id) if d.tag_id is not None else None
+                if tag is None or (tag.family != d.family):
                     rep.rejected["unknown_tag"] = rep.rejected.get("unknown_tag", 0) + 1
                     continue
                 res = estimate_pose(d.corners_px, tag_map[d.tag_id].size_m, model)
