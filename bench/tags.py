@@ -27,6 +27,7 @@ import re
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,7 @@ from slam.camera import CameraModel  # noqa: E402
 from tags.detect import (  # noqa: E402
     AprilTag3Detector,
     ArucoDetector,
+    QrDecoder,
     QrDetector,
     TagDetector,
     apriltag3_to_types,
@@ -76,6 +78,14 @@ def apriltag_configs() -> dict[str, Callable[[], TagDetector]]:
         "aruco CORNER_REFINE_NONE": lambda: ArucoDetector(corner_refinement="none"),
         "aruco CORNER_REFINE_APRILTAG": lambda: ArucoDetector(corner_refinement="apriltag"),
     }
+
+
+def read_gray(path: Path) -> np.ndarray:
+    """8-bit gray image from a file; raises when OpenCV cannot read it."""
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise FileNotFoundError(f"{path}: cannot read the image")
+    return np.asarray(img, dtype=np.uint8)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -138,13 +148,13 @@ def bench_apriltag_real(data: Path) -> dict[str, Any]:
         found = total = unmatched = 0
         for jpg in nasa:
             expected = load_expected(jpg.with_suffix(".txt"))
-            e, f, u = match(det.detect(cv2.imread(str(jpg), cv2.IMREAD_GRAYSCALE)), expected)
+            e, f, u = match(det.detect(read_gray(jpg)), expected)
             errs += e
             found += f
             total += len(expected)
             unmatched += u
         med, p95 = _stats(errs)
-        counts = {p.name: len(det.detect(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE))) for p in duck if p.is_file()}
+        counts = {p.name: len(det.detect(read_gray(p))) for p in duck if p.is_file()}
         rows.append({
             "config": name, "expected": total, "found": found, "found_pct": 100.0 * found / max(total, 1),
             "median_px": med, "p95_px": p95, "unmatched": unmatched, "duckietown_counts": counts,
@@ -169,14 +179,14 @@ def bench_rotation(duck_dir: Path) -> list[dict[str, Any]]:
     K = np.array(doc["K"], dtype=float).reshape(3, 3)
     size = float(doc["tag_size"])
     cam = CameraModel(int(doc["width"]), int(doc["height"]), K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-    ours = {"apriltag3": AprilTag3Detector(), "aruco": ArucoDetector()}
+    ours: dict[str, TagDetector] = {"apriltag3": AprilTag3Detector(), "aruco": ArucoDetector()}
     # The reference: the library's own pose (its tag frame has z into the tag: the normal is -z), with
     # its own pixel convention (cx, cy + 0.5), decimate 1 as in lib-dt-apriltags' test.
     ref = pupil_apriltags.Detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
     rows = []
     files = sorted(duck_dir.glob("test_image_rotation_*.png"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
     for p in files:
-        gray = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        gray = read_gray(p)
         row: dict[str, Any] = {"image": p.name, "stated_deg": float(p.stem.rsplit("_", 1)[1])}
         for name, det in ours.items():
             d = det.detect(gray)
@@ -248,8 +258,8 @@ def synthetic_tag_scene(
 ) -> tuple[np.ndarray, list[tuple[int, NDArrayF]]]:
     """Tags of DICT_APRILTAG_36h11 warped into a noisy frame; returns (gray, [(id, exact corners)])."""
     h, w = shape
-    img = (120 + 40 * rng.random((h // 16, w // 16))).astype(np.float32)
-    img = cv2.resize(img, (w, h), interpolation=cv2.INTER_CUBIC)
+    coarse = (120 + 40 * rng.random((h // 16, w // 16))).astype(np.float32)
+    img = np.asarray(cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC), dtype=np.float32)
     dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
     n, pad = 160, 40
     src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]]) + pad
@@ -288,6 +298,7 @@ def bench_apriltag_synthetic(seed: int = 0, n: int = 80) -> list[dict[str, Any]]
 # (b) QR
 
 
+QR_DECODERS: tuple[QrDecoder, ...] = ("wechat", "opencv", "aruco")
 QR_COMBOS: dict[str, Callable[[], QrDetector]] = {
     "QrDetector default (aruco, then wechat on rectified quads)": lambda: QrDetector(),
     "QrDetector aruco+opencv, then wechat": lambda: QrDetector(("aruco", "opencv", "wechat")),
@@ -304,10 +315,10 @@ def bench_qr_real(data: Path) -> dict[str, Any]:
     per_image = []
     for p in photos:
         expected = p.with_suffix(".txt").read_bytes().decode("utf-8")
-        gray = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        gray = read_gray(p)
         row: dict[str, Any] = {"image": f"{p.parent.name}/{p.name}"}
-        for dec in ("wechat", "opencv", "aruco"):
-            ok = any(t == expected for t, _ in single.decode_with(dec, gray))  # type: ignore[arg-type]
+        for dec in QR_DECODERS:
+            ok = any(t == expected for t, _ in single.decode_with(dec, gray))
             hits[f"{dec} alone"] += ok
             row[dec] = ok
         for name, q in combos.items():
@@ -329,13 +340,15 @@ def bench_qr_synthetic_multi(seed: int = 4, n: int = 25) -> dict[str, Any]:
         frames.append(synthetic_qr_scene(rng, texts, [float(v) for v in rng.uniform(120.0, 250.0, 3)]))
     single = QrDetector(("wechat", "opencv", "aruco"), subpix=False)
     rows = []
-    cases: dict[str, Callable[[np.ndarray], list[str]]] = {
-        f"{dec} alone": (lambda g, dec=dec: [t for t, _ in single.decode_with(dec, g)])  # type: ignore[misc]
-        for dec in ("wechat", "opencv", "aruco")
-    }
+    def alone(dec: QrDecoder) -> Callable[[np.ndarray], list[str]]:
+        return lambda g: [t for t, _ in single.decode_with(dec, g)]
+
+    def combo(q: QrDetector) -> Callable[[np.ndarray], list[str]]:
+        return lambda g: [d.payload or "" for d in q.detect(g)]
+
+    cases: dict[str, Callable[[np.ndarray], list[str]]] = {f"{dec} alone": alone(dec) for dec in QR_DECODERS}
     for name, make in QR_COMBOS.items():
-        q = make()
-        cases[name] = lambda g, q=q: [d.payload or "" for d in q.detect(g)]
+        cases[name] = combo(make())
     for name, fn in cases.items():
         ok = 0
         ts = []
@@ -385,11 +398,11 @@ def bench_qr_synthetic(seed: int = 1, n: int = 30) -> list[dict[str, Any]]:
         scenes.append(synthetic_qr_scene(rng, [text], [float(rng.uniform(120.0, 300.0))]))
     q = QrDetector(("wechat", "opencv", "aruco"), subpix=False)
     rows = []
-    for dec in ("wechat", "opencv", "aruco"):
+    for dec in QR_DECODERS:
         raw: list[NDArrayF] = []
         ref: list[NDArrayF] = []
         for img, [(text, gt)] in scenes:
-            for t, c in q.decode_with(dec, img):  # type: ignore[arg-type]
+            for t, c in q.decode_with(dec, img):
                 if t == text:
                     raw.append(np.linalg.norm(c - gt, axis=1))
                     r = refine_corners_subpix(img, c, 41, which=(0, 1, 3))
@@ -416,7 +429,7 @@ def timing_frames(data: Path, seed: int = 2) -> dict[str, tuple[np.ndarray, floa
     frames["synthetic, 4 tags 60-180 px"] = (synth, 0.16)
     photo = data / "apriltag_real_photos" / "apriltag_test_data" / "34085369442_304b6bafd9_c.jpg"
     if photo.is_file():
-        g = cv2.imread(str(photo), cv2.IMREAD_GRAYSCALE)
+        g = read_gray(photo)
         g = cv2.resize(g, None, fx=720 / g.shape[0], fy=720 / g.shape[0], interpolation=cv2.INTER_LINEAR)[:720, :1280]
         frame = np.full((720, 1280), 128, np.uint8)
         x0 = (1280 - g.shape[1]) // 2
@@ -447,21 +460,23 @@ def bench_timing(data: Path, runs: int) -> list[dict[str, Any]]:
         for name, det in detectors.items():
             n_tags = len(det.detect(gray))
 
+            def detect_only(det: TagDetector = det, gray: np.ndarray = gray) -> None:
+                det.detect(gray)
+
             def detect_and_pose(det: TagDetector = det, gray: np.ndarray = gray, size_m: float = size_m) -> None:
                 for d in det.detect(gray):
                     estimate_pose(d.corners_px, size_m, cam)
 
             rows.append({
                 "frame": frame_name, "detector": name, "tags": n_tags,
-                "detect_ms": _median_ms(lambda det=det, gray=gray: det.detect(gray), runs),
-                "detect_pose_ms": _median_ms(detect_and_pose, runs),
+                "detect_ms": _median_ms(detect_only, runs), "detect_pose_ms": _median_ms(detect_and_pose, runs),
             })
     rng = np.random.default_rng(3)
     geo = "fgqr:1;id=1;lat=44.46212345;lon=11.26412345;h=186.204;yaw_deg=0.00;size_m=0.200"
     qr_frame, _ = synthetic_qr_scene(rng, [geo, "17"], [200.0, 150.0])
     q = QrDetector()
     rows.append({"frame": "synthetic, 2 QR codes", "detector": "QrDetector default",
-                 "tags": len(q.detect(qr_frame)), "detect_ms": _median_ms(lambda: q.detect(qr_frame), runs),
+                 "tags": len(q.detect(qr_frame)), "detect_ms": _median_ms(partial(q.detect, qr_frame), runs),
                  "detect_pose_ms": float("nan")})
     return rows
 
@@ -523,6 +538,17 @@ def print_report(res: dict[str, Any]) -> None:
         print(f"{r['frame']:<34} {r['detector']:<32} {r['tags']:>4} {r['detect_ms']:>9.1f} {_f(r['detect_pose_ms'], '.1f'):>9}")
 
 
+def _json_safe(x: Any) -> Any:
+    """NaN (not measured) -> null, recursively, so the file is strict JSON."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and x != x:
+        return None
+    return x
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data", help="shared data folder")
@@ -543,7 +569,7 @@ def main() -> None:
     print_report(res)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(res, indent=2))
+        args.json.write_text(json.dumps(_json_safe(res), indent=2, allow_nan=False) + "\n")
 
 
 if __name__ == "__main__":

@@ -17,8 +17,8 @@ Choices, on the evidence of ``bench/tags.py`` (its tables; timings on a 2-core C
   tag36h11 tags, 10-32 px): AprilTag 3 at quad_decimate 1 finds 37/37 with the right id (median
   corner error 0.00 px: it is the reference's own configuration), aruco 27/37 (73 %) at 0.90 px.
   Synthetic tags with exact corners: median error 0.05 px (AprilTag 3) against 0.27 px (aruco,
-  subpixel). Aruco is faster (1280x720, 4 tags: ~6 ms against ~12 ms) but is the worse detector.
-* **quad_decimate 2** by default: ~12-14 ms at 1280x720 against ~40-55 ms at 1, and the same
+  subpixel). Aruco is faster (1280x720, 4 tags: 5-6 ms against 8-12 ms) but is the worse detector.
+* **quad_decimate 2** by default: 8-14 ms at 1280x720 against 27-55 ms at 1, and the same
   corners (edges refined at full resolution). It misses tags under ~30 px or crowded (NASA photos:
   27/37), so pass ``quad_decimate=1`` for small tags (``fieldgraph tags detect`` does).
 * **No extra cornerSubPix on AprilTag 3 corners** (``subpix=False``): it makes them worse (synthetic
@@ -52,6 +52,7 @@ Conventions, converted in exactly one place per backend
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 from collections.abc import Sequence
@@ -182,6 +183,7 @@ def _default_threads() -> int:
 # AprilTag 3
 
 
+@functools.cache
 def _pupil_detector_class() -> type:
     import pupil_apriltags
 
@@ -191,7 +193,7 @@ def _pupil_detector_class() -> type:
         Its ``__del__`` destroys the family before ``apriltag_detector_destroy``, which then frees the
         family's decode table through the freed family (use after free): a segfault at garbage
         collection, reproducible by creating and dropping ~30 detectors. Detaching the families first
-        is the order apriltag's own examples use.
+        makes the two calls safe in either order (apriltag's own examples destroy the detector first).
         """
 
         def __del__(self) -> None:

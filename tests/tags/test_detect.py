@@ -16,6 +16,8 @@ from slam.errors import ConfigError
 from tags.detect import (
     AprilTag3Detector,
     ArucoDetector,
+    Backend,
+    QrDecoder,
     QrDetector,
     TagDetector,
     apriltag3_to_types,
@@ -27,10 +29,16 @@ from tags.qr import parse_payload
 
 DICT = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
 MARKER_PX = 160
-BACKENDS = ["apriltag3", "aruco"]
+BACKENDS: list[Backend] = ["apriltag3", "aruco"]
 
 
-def _detector(backend: str) -> TagDetector:
+def _gray(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    assert img is not None, path
+    return img
+
+
+def _detector(backend: Backend) -> TagDetector:
     # decimate 1 in the tests: exact recall on the small tags; the default (2) is covered separately
     return make_detector(backend, quad_decimate=1.0) if backend == "apriltag3" else make_detector(backend)
 
@@ -79,7 +87,7 @@ def test_pupil_decodes_the_opencv_marker_and_its_native_order() -> None:
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("roll_deg", [0.0, 33.0, 90.0, 161.0, 250.0])
-def test_corner_order_on_a_rotated_tag(backend: str, roll_deg: float) -> None:
+def test_corner_order_on_a_rotated_tag(backend: Backend, roll_deg: float) -> None:
     """Corners come out TL, TR, BR, BL of the marker as generated, whatever its rotation in the image."""
     quad = _quad((320.0, 240.0), 150.0, roll_deg, skew=0.1)
     d = _detector(backend).detect(_render([(11, quad)]))
@@ -101,11 +109,11 @@ def test_apriltag3_corners_are_in_opencv_pixel_convention() -> None:
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_several_tags_per_image(backend: str) -> None:
+def test_several_tags_per_image(backend: Backend) -> None:
     truth = [(5, _quad((130, 120), 110, 10)), (17, _quad((480, 130), 90, -70)), (123, _quad((170, 360), 70, 200)),
              (300, _quad((470, 360), 130, 95, skew=0.08))]
     d = _detector(backend).detect(_render(truth, seed=1))
-    assert sorted(x.tag_id for x in d) == [5, 17, 123, 300]
+    assert sorted(int(x.tag_id or -1) for x in d) == [5, 17, 123, 300]
     for tag_id, quad in truth:
         (hit,) = [x for x in d if x.tag_id == tag_id]
         assert np.linalg.norm(hit.corners_px - quad, axis=1).max() < 0.5
@@ -190,10 +198,12 @@ def _qr_image(items: list[tuple[str, np.ndarray]], shape: tuple[int, int] = (480
 GEO = "fgqr:1;id=17;lat=44.46212345;lon=11.26412345;h=186.204;yaw_deg=110.00;size_m=0.200"
 
 
-@pytest.mark.parametrize("decoders", [("aruco", "wechat"), ("aruco", "opencv", "wechat")])
-def test_two_qr_codes_in_one_image(decoders: tuple[str, ...]) -> None:
+@pytest.mark.parametrize("decoders, full_frame", [
+    (("aruco", "wechat"), False), (("aruco", "opencv", "wechat"), False), (("opencv", "wechat"), True),
+])
+def test_two_qr_codes_in_one_image(decoders: tuple[QrDecoder, ...], full_frame: bool) -> None:
     truth = [(GEO, _quad((220, 230), 220, 20, skew=0.05)), ("tag:5", _quad((590, 240), 170, 200))]
-    d = QrDetector(decoders).detect(_qr_image(truth))  # type: ignore[arg-type]
+    d = QrDetector(decoders, wechat_full_frame=full_frame).detect(_qr_image(truth))
     assert sorted(x.payload or "" for x in d) == sorted(t for t, _ in truth)
     for text, quad in truth:
         (hit,) = [x for x in d if x.payload == text]
@@ -235,7 +245,7 @@ def test_nasa_photos_apriltag3(data_dir: Path) -> None:
     det = AprilTag3Detector(quad_decimate=1.0, refine_edges=False)
     errs, found, total = [], 0, 0
     for jpg in photos:
-        dets = det.detect(cv2.imread(str(jpg), cv2.IMREAD_GRAYSCALE))
+        dets = det.detect(_gray(jpg))
         for tag_id, c in _expected(jpg.with_suffix(".txt")):
             total += 1
             near = [d for d in dets if np.linalg.norm(d.corners_px.mean(0) - c.mean(0)) < 5.0]
@@ -252,7 +262,7 @@ def test_zxing_qr_photos(data_dir: Path) -> None:
     assert len(photos) == 22
     q = QrDetector()
     ok = sum(any(d.payload == p.with_suffix(".txt").read_bytes().decode("utf-8")
-                 for d in q.detect(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE))) for p in photos)
+                 for d in q.detect(_gray(p))) for p in photos)
     assert ok / len(photos) >= 0.90, ok
 
 
