@@ -19,7 +19,8 @@ def tag_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     run = tmp_path_factory.mktemp("tagrun") / "run"
     block = BlockConfig(n_rows=4, row_length_m=25.0, net_rows=(1, 3), qr_rows=(0,))
-    sim = replace(SimConfig(), blackout=BlackoutConfig(front_s=8.0, rear_s=3.0, rear_offset_s=2.0, corridor=0), tags=TagSimConfig(stops=True, render=True))
+    blackout = BlackoutConfig(front_s=8.0, rear_s=3.0, rear_offset_s=2.0, corridor=0)
+    sim = replace(SimConfig(), blackout=blackout, tags=TagSimConfig(stops=True, render=True))
     simulate_run(run, seed=1, preset="net", block=block, sim=sim)
     return run
 
