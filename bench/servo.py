@@ -15,26 +15,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-# Run as a script, this file's folder is sys.path[0] and bench/tags.py would be imported as the
-# package ``tags``; drop that entry (as bench/tags.py does). ``python -m bench.servo`` needs no such step.
-if __name__ == "__main__" and sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
-    del sys.path[0]
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from eval.servo_sim import run_servo, sample_first_sighting  # noqa: E402
-from eval.simulate import R_BASE_CAM_FORWARD  # noqa: E402
-from slam import se3  # noqa: E402
-from slam.camera import CameraModel  # noqa: E402
-from tags.error_model import DEFAULT_PATH, load_default  # noqa: E402
-from tags.servo import AlignmentGate  # noqa: E402
+from eval.servo_sim import run_servo, sample_first_sighting
+from eval.simulate import R_BASE_CAM_FORWARD
+from slam import se3
+from slam.camera import CameraModel
+from tags.error_model import DEFAULT_PATH, load_default
+from tags.servo import AlignmentGate
 
 # The rig of eval.simulate.build_rig: cam_front, ZED-like VGA intrinsics, at base (0.45, 0.06, 0.65).
 CAMERA = CameraModel(640, 480, 350.0, 350.0, 320.0, 240.0)

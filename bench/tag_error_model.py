@@ -15,21 +15,15 @@ import argparse
 import dataclasses
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
-# Run as a script, bench/ is sys.path[0] and bench/tags.py would shadow the ``tags`` package; drop that
-# entry (``python -m bench.tag_error_model`` from the repo root needs no such step).
-if __name__ == "__main__" and sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
-    del sys.path[0]
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from eval.tag_error import CellStats, SweepConfig, default_workers, look_at_tag, run_sweep  # noqa: E402
-from eval.tag_render import render_tag, zed_camera  # noqa: E402
-from slam.camera import CameraModel  # noqa: E402
-from tags.error_model import D0_M, DEFAULT_PATH, TagErrorModel  # noqa: E402
+from eval.tag_error import CellStats, SweepConfig, default_workers, look_at_tag, run_sweep
+from eval.tag_render import render_tag, zed_camera
+from slam.camera import CameraModel
+from tags.error_model import D0_M, DEFAULT_PATH, TagErrorModel
 
 
 def main() -> None:

@@ -32,26 +32,24 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-# Run as a script, sys.path[0] is bench/, where bench/tags.py would shadow the project's ``tags``
-# package; drop it (``python -m bench.tag_pose_real`` from the repo root needs no such step).
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     del sys.path[0]
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import re  # noqa: E402
-from dataclasses import asdict, dataclass  # noqa: E402
+import argparse
+import json
+import re
+from dataclasses import asdict, dataclass
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-import yaml  # noqa: E402
+import cv2
+import numpy as np
+import yaml
 
-from slam import se3  # noqa: E402
-from slam.camera import CameraModel  # noqa: E402
-from slam.trajectory import atomic_write_text  # noqa: E402
-from tags.detect import apriltag3_to_types  # noqa: E402
-from tags.pose import PoseLimits, estimate_pose  # noqa: E402
-from tags.types import Rejected, TagPose  # noqa: E402
+from slam import se3
+from slam.camera import CameraModel
+from slam.trajectory import atomic_write_text
+from tags.detect import apriltag3_to_types
+from tags.pose import PoseLimits, estimate_pose
+from tags.types import Rejected, TagPose
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "apriltag_real_photos" / "duckietown_dt_apriltags"
 #: The AprilTag 3 tag frame (x right, y down of the AprilTag image, z into the tag) -> ours (tags.types:

@@ -11,7 +11,7 @@ Backends
     QR codes: the WeChat decoder of opencv-contrib (no model files) and OpenCV's ``QRCodeDetector`` /
     ``QRCodeDetectorAruco``, several codes per image; payloads parsed by :mod:`tags.qr`.
 
-Choices, on the evidence of ``bench/tags.py`` (its tables; timings on a 2-core CPU)
+Choices, on the evidence of ``bench/tag_detection.py`` (its tables; timings on a 2-core CPU)
 -------------------------------------------------------------------------------
 * **AprilTag backend ``apriltag3``** (the default of :func:`make_detector`). NASA photos (37 expected
   tag36h11 tags, 10-32 px): AprilTag 3 at quad_decimate 1 finds 37/37 with the right id (median
@@ -78,7 +78,7 @@ APRILTAG3_TO_TYPES = (1, 0, 3, 2)
 APRILTAG3_PIXEL_OFFSET_PX = -0.5
 """Added to AprilTag 3 corners: pixel-corner origin (the library) to pixel-centre origin (OpenCV)."""
 QR_PIXEL_OFFSET_PX: dict[str, float] = {"wechat": -0.5, "opencv": 0.0, "aruco": 0.0}
-"""Added to each QR decoder's corners (WeChat follows zxing's pixel-corner origin); measured in bench/tags.py."""
+"""Added to each QR decoder's corners (WeChat follows zxing's pixel-corner origin); measured in bench/tag_detection.py."""
 QR_FINDER_CORNERS = (0, 1, 3)
 """TL, TR and BL are outer corners of finder patterns (sharp L corners); BR is extrapolated by the decoder."""
 QR_MODULES_FOR_WINDOW = 41
@@ -133,7 +133,7 @@ def to_gray(image: npt.NDArray[Any]) -> GrayImage:
 def apriltag3_to_types(corners_native: npt.ArrayLike) -> NDArrayF:
     """AprilTag 3 library corners (4,2) (its order, pixel-corner origin) -> ``tags.types`` order, OpenCV pixels.
 
-    The one place where the library's convention is converted; also used by ``bench/tags.py`` on the
+    The one place where the library's convention is converted; also used by ``bench/tag_detection.py`` on the
     library's reference ``.txt`` corners so that both sides of a comparison are in one convention.
     """
     c = np.asarray(corners_native, dtype=np.float64).reshape(4, 2)

@@ -13,7 +13,7 @@
 (c) Timing on 1280x720 frames: detection (median of N runs) and detection + pose
     (``tags.pose.estimate_pose``: IPPE square, both solutions, LM refinement, covariance).
 
-    .venv/bin/python bench/tags.py [--data ../shared/data] [--json PATH] [--runs 50]
+    .venv/bin/python bench/tag_detection.py [--data ../shared/data] [--json PATH] [--runs 50]
     (or .venv/bin/python -m bench.tags ...)
 """
 
@@ -24,25 +24,18 @@ import json
 import os
 import platform
 import re
-import sys
 import time
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 from typing import Any
 
-# Run as a script, this file's folder is sys.path[0] and this file (bench/tags.py) would be imported
-# as the package ``tags``; drop that entry so that ``tags`` is the project's package.
-# (``python -m bench.tags`` from the repo root needs no such step.)
-if __name__ == "__main__" and sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
-    del sys.path[0]
+import cv2
+import numpy as np
+import pupil_apriltags
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-import pupil_apriltags  # noqa: E402
-
-from slam.camera import CameraModel  # noqa: E402
-from tags.detect import (  # noqa: E402
+from slam.camera import CameraModel
+from tags.detect import (
     AprilTag3Detector,
     ArucoDetector,
     QrDecoder,
@@ -52,8 +45,8 @@ from tags.detect import (  # noqa: E402
     quad_side_px,
     refine_corners_subpix,
 )
-from tags.pose import estimate_pose  # noqa: E402
-from tags.types import Detection, TagPose  # noqa: E402
+from tags.pose import estimate_pose
+from tags.types import Detection, TagPose
 
 ROOT = Path(__file__).resolve().parents[1]
 NDArrayF = np.ndarray
