@@ -65,7 +65,10 @@ def main() -> None:
         print(line)
 
     model.save(args.out)
-    print(f"\nwrote {args.out}")
+    # The measured cells beside the model, so reports can show the sweep (figure + table) it was fitted on.
+    sweep_path = args.out.with_name("error_sweep.json")
+    sweep_path.write_text(json.dumps({"cells": meta["cells"]}, indent=1, default=float) + "\n")
+    print(f"\nwrote {args.out} and {sweep_path}")
     if args.figure:
         from fieldgraph.tag_figures import plot_error_sweep
 

@@ -10,8 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from fieldgraph.config import OptimizeConfig, load_config
-from fieldgraph.tags_cmd import cmd_tags  # noqa: F401  (the `tags` command, dispatched by name from cli.main)
 from fieldgraph.pipeline import RunPipeline, write_json
+from fieldgraph.tags_cmd import cmd_tags  # noqa: F401  (the `tags` command, dispatched by name from cli.main)
 from slam.errors import ConfigError, DatasetError
 
 

@@ -75,6 +75,18 @@ def format_table(reports: dict[str, dict[str, Any]], checks: dict[str, dict[str,
     return "\n".join(lines)
 
 
+def _tag_error_data() -> dict[str, Any] | None:
+    """The error sweep and model shipped in ``tags/data`` (written by bench/tag_error_model.py)."""
+    import json
+
+    from tags.error_model import DEFAULT_PATH, load_default
+
+    sweep = Path(DEFAULT_PATH).with_name("error_sweep.json")
+    if not sweep.is_file():
+        return None
+    return {"cells": json.loads(sweep.read_text())["cells"], "model": load_default()}
+
+
 def run_demo(out: Path, presets: Sequence[str], seed: int = 0, config: OptimizeConfig | None = None,
              log: Callable[[str], None] = lambda s: None, tags: str = "gated") -> dict[str, Any]:
     """Simulate, optimize, evaluate and report every preset into ``out``; returns the summary.
@@ -116,6 +128,6 @@ def run_demo(out: Path, presets: Sequence[str], seed: int = 0, config: OptimizeC
                "total_time_s": time.perf_counter() - t_all, "reports": reports}
     write_json(out / "report.json", summary)
     if arts:
-        arts[0] = {**arts[0], "summary": checks}
+        arts[0] = {**arts[0], "summary": checks, "tag_error": _tag_error_data()}
         report_mod.write_html(out / "report.html", arts)
     return {"table": format_table(reports, checks), "values": [c["value"] for c in checks.values()], **summary}

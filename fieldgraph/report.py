@@ -95,6 +95,9 @@ def write_html(path: Path, runs: list[dict[str, Any]]) -> None:
         body.append('<p class="note">No runs.</p>')
     for n, (run, title) in enumerate(zip(runs, titles)):
         body.append(_run_section(n, title, run))
+    tag_error = runs[0].get("tag_error") if runs else None
+    if isinstance(tag_error, Mapping) and tag_error.get("cells"):
+        body.append(_tag_error_section(tag_error))
     page_title = titles[0] if len(runs) == 1 else f"{len(runs)} runs"
     atomic_write_text(Path(path), _PAGE.format(title=_e(f"fieldgraph report: {page_title}"), body="\n".join(body)))
 
@@ -102,6 +105,35 @@ def write_html(path: Path, runs: list[dict[str, Any]]) -> None:
 # --------------------------------------------------------------------------------------------------
 # sections
 # --------------------------------------------------------------------------------------------------
+def _tag_error_section(te: Mapping[str, Any]) -> str:
+    """The tag pose-error sweep the prior covariance was fitted on: figure (like the paper's Fig. 5)
+    and the per-cell table at 0.30 m and 0.50 m."""
+    from fieldgraph.tag_figures import error_sweep_figure
+
+    cells = list(te["cells"])
+    fig = error_sweep_figure(cells, (0.30, 0.50), te.get("model"))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    img = base64.b64encode(buf.getvalue()).decode("ascii")
+
+    def g(c: Any, k: str) -> Any:
+        return c.get(k) if isinstance(c, Mapping) else getattr(c, k, None)
+
+    rows = []
+    for d in (0.30, 0.50):
+        for c in sorted((c for c in cells if abs(float(g(c, "distance_m")) - d) < 1e-6), key=lambda c: float(g(c, "angle_deg"))):
+            rows.append(f"<tr><td class=\"num\">{d:.2f}</td><td class=\"num\">{float(g(c, 'angle_deg')):+.1f}</td>"
+                        f"<td class=\"num\">{_num(g(c, 'detect_rate'), '.2f')}</td>"
+                        f"<td class=\"num\">{_num(g(c, 'median_trans_mm'), '.2f')}</td>"
+                        f"<td class=\"num\">{_num(g(c, 'median_rot_deg'), '.3f')}</td></tr>")
+    return ('<section id="tag-error"><h2>Tag pose error vs distance and viewing angle</h2>'
+            '<p>The paper\'s experiment on the synthetic camera (bench/tag_error_model.py): the fitted model gives the '
+            'covariance of every gated tag prior.</p>'
+            f'<img alt="tag error sweep" src="data:image/png;base64,{img}">'
+            '<table><tr><th>distance m</th><th>angle deg</th><th>detected</th><th>median t mm</th>'
+            '<th>median rot deg</th></tr>' + "".join(rows) + "</table></section>")
+
+
 def _summary_section(summary: Mapping[str, Any]) -> str:
     rows = []
     n_pass = 0
