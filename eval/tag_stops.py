@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -198,7 +199,8 @@ def plan_tag_stops(plan: PathPlan, world: World, T_base_cam: NDArrayF, servo: Se
     return SplicedPlan(plan, excursions)
 
 
-_SERVO_CACHE: dict[tuple[object, ...], tuple[NDArrayF, NDArrayF, bool, dict[str, object]]] = {}
+_FRAME_CACHE: dict[tuple[object, ...], tuple[list[tuple[int, bytes]], Any]] = {}
+_SERVO_CACHE: dict[tuple[object, ...], tuple[NDArrayF, NDArrayF, bool, Any]] = {}
 
 
 def servo_function(world: World, camera: object, T_base_cam: NDArrayF, rng: np.random.Generator,
@@ -270,12 +272,23 @@ def render_tag_frames(folder: object, plan: SplicedPlan | PathPlan, world: World
     times = frame_times(plan, world, T_base_cam, cfg.path_rate_hz, cfg.stop_rate_hz,  # type: ignore[attr-defined]
                         cfg.max_render_dist_m)  # type: ignore[attr-defined]
     T_wc = plan.sample(np.array([t for t, _ in times])) @ T_base_cam if times else np.zeros((0, 4, 4))
-    for (t, tag_id), T in zip(times, T_wc):
-        tag = tags[tag_id]
-        T_cam_tag = se3.inv(T) @ tag.T_world_tag
-        gray, _ = render_tag(camera, T_cam_tag, tag_id, tag.size_m, rng)
-        ns = int(round((start_stamp_s + t) * 1e9))
+    # Same views from the same generator state render the same frames (the demo's presets share
+    # their drive): encode them once per process and advance the generator as rendering would.
+    key = (T_wc.tobytes(), tuple(times), start_stamp_s, repr(rng.bit_generator.state), repr(camera))
+    if key not in _FRAME_CACHE:
+        frames = []
+        for (t, tag_id), T in zip(times, T_wc):
+            tag = tags[tag_id]
+            T_cam_tag = se3.inv(T) @ tag.T_world_tag
+            gray, _ = render_tag(camera, T_cam_tag, tag_id, tag.size_m, rng)  # type: ignore[arg-type]
+            ok, png = cv2.imencode(".png", gray)
+            frames.append((int(round((start_stamp_s + t) * 1e9)), png.tobytes()))
+        _FRAME_CACHE.clear()  # one drive's frames at a time: they are tens of MB
+        _FRAME_CACHE[key] = (frames, rng.bit_generator.state)
+    frames, state = _FRAME_CACHE[key]
+    rng.bit_generator.state = state
+    for ns, data in frames:
         tmp = out / f".{ns}.tmp.png"
-        cv2.imwrite(str(tmp), gray)
+        tmp.write_bytes(data)
         tmp.replace(out / f"{ns}.png")
-    return len(times)
+    return len(frames)

@@ -11,6 +11,8 @@ from fieldgraph.config import OptimizeConfig
 from fieldgraph.pipeline import RunPipeline, write_json
 
 DEMO_SMOOTHERS = ("batch", "batch_gnc", "isam2", "fixed_lag")
+#: GNC (seconds, not tenths) runs where there are outliers to find: the multipath preset.
+GNC_PRESETS = ("net-multipath",)
 
 
 def _ate(rep: dict[str, Any], variant: str) -> float:
@@ -55,11 +57,15 @@ def acceptance(reports: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _cell(x: float) -> str:
+    return f"{x:>17.4f}" if x == x else f"{'-':>17}"
+
+
 def format_table(reports: dict[str, dict[str, Any]], checks: dict[str, dict[str, Any]]) -> str:
     variants = ("fused_batch", "fused_batch_gnc", "fused_isam2", "fused_fixed_lag", "ekf", "gnss_only", "odometry_only")
     lines = ["ATE RMSE (m), world frame, no alignment", f"{'preset':<15}" + "".join(f"{v:>17}" for v in variants)]
     for preset, r in reports.items():
-        lines.append(f"{preset:<15}" + "".join(f"{_ate(r, v):>17.4f}" for v in variants))
+        lines.append(f"{preset:<15}" + "".join(_cell(_ate(r, v)) for v in variants))
     tag_variants = ("tags_none", "tags_ungated", "tags_gated")
     if any(v in r["variants"] for r in reports.values() for v in tag_variants):
         lines.append("")
@@ -114,8 +120,8 @@ def run_demo(out: Path, presets: Sequence[str], seed: int = 0, config: OptimizeC
         run_dir = out / "runs" / preset
         sim = simulate_run(run_dir, seed=seed, preset=preset, sim=sim_cfg)
         t_sim = time.perf_counter() - t0
-        pipe = RunPipeline(run_dir, replace(cfg, tag_ablation=preset == "net"), smoothers=DEMO_SMOOTHERS,
-                           baselines=True)
+        smoothers = [s for s in DEMO_SMOOTHERS if s != "batch_gnc" or preset in GNC_PRESETS]
+        pipe = RunPipeline(run_dir, replace(cfg, tag_ablation=preset == "net"), smoothers=smoothers, baselines=True)
         rep = pipe.run()
         rep["simulation"] = sim.as_dict() if hasattr(sim, "as_dict") else dict(sim.__dict__)
         rep["timings_s"]["simulate_s"] = t_sim

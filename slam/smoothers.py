@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import gtsam
@@ -160,10 +160,13 @@ def solve_batch(pg: PoseGraph, config: BatchConfig | None = None, initial: gtsam
     error_final = float("nan")
     for round_ in range(cfg.gate_rounds + 1):
         use = [n for n in idx if n not in excluded] if excluded else idx
-        graph = pg.graph if (len(use) == len(pg) and cfg.robust == "none") else _graph_for(pg, use, cfg)
+        # GNC decides the outliers once; after the gate removed them, LM (robust kernels) polishes from
+        # GNC's answer -- a second GNC would redo the whole continuation for the same result.
+        rcfg = cfg if round_ == 0 else replace(cfg, robust="none")
+        graph = pg.graph if (len(use) == len(pg) and rcfg.robust == "none") else _graph_for(pg, use, rcfg)
         if round_ == 0:
             error_initial = float(graph.error(values0))
-        values, its, error_final = _optimize(pg, graph, use, values, cfg)
+        values, its, error_final = _optimize(pg, graph, use, values, rcfg)
         iterations += its
         if round_ == cfg.gate_rounds or not gated:
             break
@@ -179,7 +182,7 @@ def solve_batch(pg: PoseGraph, config: BatchConfig | None = None, initial: gtsam
             break
         excluded.update(new)
     use = [n for n in idx if n not in excluded] if excluded else idx
-    if cfg.robust == "gnc":
+    if cfg.robust == "gnc" and not np.isfinite(error_final):
         # Report the error under the graph's own noise models, not GNC's final weights.
         error_final = float(_graph_for(pg, use, BatchConfig()).error(values))
     return SmootherResult(
