@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from eval.world import Pass, PathPlan, World
+from eval.world import Pass, PathPlan, World, base_on_terrain
 from slam import se3
 
 NDArrayF = npt.NDArray[np.float64]
@@ -170,18 +170,7 @@ def make_excursion(t_plan: float, tag_id: int, T_world_base0: NDArrayF, approach
 
 def on_terrain(poses: NDArrayF, world: World) -> NDArrayF:
     """Keep x, y and heading; take height and the ground normal from the terrain (as the planner does)."""
-    xy = poses[:, :2, 3]
-    yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
-    n = world.terrain.normal(xy)
-    d = np.column_stack([np.cos(yaw), np.sin(yaw), np.zeros(len(yaw))])
-    x = d - np.sum(d * n, axis=1, keepdims=True) * n
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    y = np.cross(n, x)
-    out = np.tile(np.eye(4), (len(poses), 1, 1))
-    out[:, :3, 0], out[:, :3, 1], out[:, :3, 2] = x, y, n
-    out[:, :2, 3] = xy
-    out[:, 2, 3] = world.terrain.height(xy)
-    return out
+    return base_on_terrain(world, poses[:, :2, 3], np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))
 
 
 ServoFn = Callable[[NDArrayF, int], tuple[NDArrayF, NDArrayF, bool]]

@@ -585,6 +585,21 @@ class Pass:
     t_end: float
 
 
+def base_on_terrain(world: World, xy: NDArrayF, yaw: NDArrayF) -> NDArrayF:
+    """Base poses (N,4,4) standing on the terrain at world ``xy`` (N,2) with ENU heading ``yaw`` (N,):
+    z along the ground normal, x the heading projected onto the ground, height from the terrain."""
+    n = world.terrain.normal(xy)
+    d = np.column_stack([np.cos(yaw), np.sin(yaw), np.zeros(len(yaw))])
+    x = d - np.sum(d * n, axis=1, keepdims=True) * n
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(n, x)
+    poses = np.tile(np.eye(4), (len(xy), 1, 1))
+    poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2] = x, y, n
+    poses[:, :2, 3] = xy
+    poses[:, 2, 3] = world.terrain.height(xy)
+    return poses
+
+
 class PathPlan:
     """The ground-truth drive through the block as a function of time since the path start.
 
@@ -657,17 +672,7 @@ class PathPlan:
         R2 = self.world.T_world_block[:2, :2]
         xy = uv @ R2.T
         yaw = heading_block + float(np.arctan2(R2[1, 0], R2[0, 0]))
-        terrain = self.world.terrain
-        n = terrain.normal(xy)
-        d = np.column_stack([np.cos(yaw), np.sin(yaw), np.zeros(len(yaw))])
-        x = d - np.sum(d * n, axis=1, keepdims=True) * n
-        x /= np.linalg.norm(x, axis=1, keepdims=True)
-        y = np.cross(n, x)
-        poses = np.tile(np.eye(4), (len(t), 1, 1))
-        poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2] = x, y, n
-        poses[:, :2, 3] = xy
-        poses[:, 2, 3] = terrain.height(xy)
-        return poses
+        return base_on_terrain(self.world, xy, yaw)
 
     def twist_base(self, t: npt.ArrayLike, h: float = 1e-3) -> tuple[NDArrayF, NDArrayF]:
         """Body velocity at times ``t`` (N,): linear (N,3) m/s and angular (N,3) rad/s, in ``base``.
