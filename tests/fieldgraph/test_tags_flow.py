@@ -38,3 +38,14 @@ def test_stops_frames_and_the_tag_ablation(tag_run: Path) -> None:
     # Every sighting that did not become a prior is counted with its reason.
     rej = v["tags_gated"]["rejected"]["tag"]
     assert any(r.startswith("gate_") for r in rej)
+
+
+def test_recording_shows_sightings_and_tag_priors(tag_run: Path, tmp_path: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    pipe = RunPipeline(tag_run, replace(OptimizeConfig(html=False, rerun=True)), smoothers=("batch",))
+    rep = pipe.run()
+    pipe.write(tmp_path / "out", rep)
+    paths = {str(ch.entity_path) for ch in RrdReader(tmp_path / "out" / "recording.rrd").stream()}
+    assert {"/world/tags", "/world/tags/sightings/accepted", "/world/tags/sightings/rejected",
+            "/world/factors/tag"} <= paths
