@@ -181,7 +181,7 @@ class RunPipeline:
         for name in self.smoothers:
             t0 = time.perf_counter()
             if name == "batch_gnc":
-                res = solve_batch(self.pg, _with_gnc(cfg))
+                res = solve_batch(self.pg, replace(cfg.batch, robust="gnc"))
             elif name in ("isam2", "fixed_lag"):
                 step, close = callback(name, self.pg.n_keyframes)
                 try:
@@ -220,7 +220,7 @@ class RunPipeline:
         meas = [GnssMeasurement(f.stamp, p, np.diag(fix_sigmas(f, gcfg) ** 2)) for f, p in zip(admitted, pos)]
         steps = [OdomStep(float(stamps[s.i]), float(stamps[s.i + 1]), s.T_i_j, s.cov) for s in rep.steps]
         # Same start as the smoothers: the GNSS-aligned odometry chain's first pose.
-        res = run_ekf(self.pg.initial.atPose3(_key0()).matrix(), steps, meas, inp.T_base_antenna, EkfConfig())
+        res = run_ekf(self.pg.poses(self.pg.initial)[0], steps, meas, inp.T_base_antenna, EkfConfig())
         return Variant("ekf", res.trajectory, None, {
             "n_gnss_used": res.n_gnss_used, "n_rejected": len(res.rejected), "time_s": res.update_time_s,
         })
@@ -365,16 +365,6 @@ class RunPipeline:
             "graph": self.pg,
             "values": main.result.values if main.result is not None else None,
         }
-
-
-def _with_gnc(cfg: OptimizeConfig) -> Any:
-    return replace(cfg.batch, robust="gnc")
-
-
-def _key0() -> int:
-    from slam.graph import key
-
-    return key(0)
 
 
 def _gnss_summary(inp: GraphInputs) -> dict[str, Any]:
