@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
+import logging
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
+import cv2
+import numpy as np
+import numpy.typing as npt
+
 from slam.build import GraphInputs
-from slam.camera import Rig
+from slam.camera import Rig, StereoCamera
+from slam.datasets.base import NDArrayF, ReaderSpec, check_index, read_gray, register
 from slam.errors import CalibrationError, DatasetError
 from slam.geodesy import Datum
 from slam.odometry import CameraOdometry, WheelOdometry
-from slam.records import GnssFix, WheelOdom, read_gnss_csv, read_wheel_csv
+from slam.records import GnssFix, RgbdFrame, StereoFrame, WheelOdom, read_gnss_csv, read_wheel_csv
 from slam.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
 
 
 class RunFolder:
@@ -70,6 +79,46 @@ class RunFolder:
             out.append((ns * 1e-9, p))
         return sorted(out)
 
+    def _stamped_ns(self, camera: str, stream: str) -> dict[int, Path]:
+        return {int(p.stem): p for _, p in self.images(camera, stream)}
+
+    def _paired(self, camera: str, a: str, b: str) -> tuple[list[tuple[int, Path, Path]], int]:
+        """(stamp_ns, a-path, b-path) in time order for stamps in both streams, and how many ``a`` lacked ``b``."""
+        sa, sb = self._stamped_ns(camera, a), self._stamped_ns(camera, b)
+        pairs = [(ns, sa[ns], sb[ns]) for ns in sorted(sa) if ns in sb]
+        missing = len(sa) - len(pairs)
+        if missing:
+            log.warning(
+                "%s: %d %s image(s) of camera %s have no %s partner with the same stamp; skipped",
+                self.path, missing, a, camera, b,
+            )  # fmt: skip
+        return pairs, missing
+
+    def stereo_pairs(self, camera: str) -> tuple[list[tuple[int, Path, Path]], int]:
+        """``cameras/<camera>/left|right/<stamp_ns>.png`` matched by stamp: (stamp_ns, left, right) in
+        time order, and the number of left images skipped for lack of a right one."""
+        return self._paired(camera, "left", "right")
+
+    def stereo_frames(self, camera: str) -> Iterator[StereoFrame]:
+        """Stereo pairs of ``camera`` in time order (grayscale uint8); unpaired left images are skipped
+        (counted by :meth:`stereo_pairs`, logged as a warning). Images are read as they are yielded."""
+        pairs, _ = self.stereo_pairs(camera)
+        for ns, left, right in pairs:
+            yield StereoFrame(ns * 1e-9, camera, read_gray(left), read_gray(right))
+
+    def stereo_source(self, camera: str | None = None) -> RunFolderStereo:
+        """An indexable :class:`RunFolderStereo` of ``camera`` (default: the rig's only stereo camera)."""
+        return RunFolderStereo(self, camera)
+
+    def rgbd_frames(self, camera: str) -> Iterator[RgbdFrame]:
+        """``cameras/<camera>/rgb|depth/<stamp_ns>.png`` matched by stamp, in time order.
+
+        RGB is (H,W,3) uint8 in RGB order; depth is uint16 millimetres on disk and comes back as
+        float32 metres with 0 = invalid. Frames without both images are skipped (logged)."""
+        pairs, _ = self._paired(camera, "rgb", "depth")
+        for ns, rgb_p, depth_p in pairs:
+            yield RgbdFrame(ns * 1e-9, camera, _read_rgb(rgb_p), _read_depth_m(depth_p))
+
     @property
     def tags_yaml(self) -> Path | None:
         p = self.path / "tags.yaml"
@@ -91,3 +140,79 @@ class RunFolder:
             datum=datum,
             T_base_antenna=self.rig.T_base_antenna,
         )
+
+
+def _read_rgb(path: Path) -> npt.NDArray[np.uint8]:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DatasetError(f"{path}: cannot read colour image (missing, truncated or not an image)")
+    return np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+
+
+def _read_depth_m(path: Path) -> npt.NDArray[np.float32]:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DatasetError(f"{path}: cannot read depth image (missing, truncated or not an image)")
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise DatasetError(
+            f"{path}: depth must be a single-channel 16-bit PNG in millimetres, got {img.dtype} with shape {img.shape}"
+        )
+    return (img.astype(np.float32) * np.float32(1e-3)).astype(np.float32)
+
+
+class RunFolderStereo:
+    """The stereo pairs of one run-folder camera as an indexable :class:`~slam.datasets.base.StereoSource`.
+
+    :meth:`groundtruth` is ``groundtruth.tum`` (``T_world_base``, the vehicle base, not the camera).
+    """
+
+    def __init__(self, run: RunFolder, camera: str | None = None) -> None:
+        self.run = run
+        stereo = [n for n, c in run.rig.cameras.items() if c.kind == "stereo"]
+        if camera is None:
+            if len(stereo) != 1:
+                raise DatasetError(
+                    f"{run.path}: pick a stereo camera, rig.yaml has {len(stereo)} ({', '.join(stereo) or 'none'})"
+                )
+            camera = stereo[0]
+        if camera not in run.rig.cameras:
+            raise CalibrationError(
+                f"{run.path / 'rig.yaml'}: no camera {camera!r} (found: {', '.join(run.rig.cameras) or 'none'})"
+            )
+        self.name = camera
+        self._camera = run.rig.cameras[camera].stereo
+        self._pairs, self.unpaired = run.stereo_pairs(camera)
+        if not self._pairs:
+            raise DatasetError(f"{run.path / 'cameras' / camera}: no stereo pairs (left/ and right/ <stamp_ns>.png)")
+        self._stamps = np.array([ns for ns, _, _ in self._pairs], dtype=np.float64) * 1e-9
+
+    @property
+    def camera(self) -> StereoCamera:
+        return self._camera
+
+    @property
+    def stamps(self) -> NDArrayF:
+        return self._stamps
+
+    def __len__(self) -> int:
+        return len(self._pairs)
+
+    def __getitem__(self, i: int) -> StereoFrame:
+        ns, left, right = self._pairs[check_index(i, len(self), str(self.run.path))]
+        return StereoFrame(ns * 1e-9, self.name, read_gray(left), read_gray(right))
+
+    def __iter__(self) -> Iterator[StereoFrame]:
+        return (self[i] for i in range(len(self)))
+
+    def groundtruth(self) -> Trajectory | None:
+        return self.run.groundtruth() if self.run.has_groundtruth else None
+
+
+register(
+    ReaderSpec(
+        name="run_folder",
+        layout="fieldgraph run folder with rig.yaml and cameras/<name>/left|right/<stamp_ns>.png",
+        matches=lambda p: (p / "rig.yaml").is_file(),
+        open=lambda p: RunFolderStereo(RunFolder(p)),
+    )
+)
