@@ -1,0 +1,389 @@
+"""Stereo visual odometry for one rectified stereo camera: :class:`StereoVO` and :func:`run_vo`.
+
+Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
+
+1. *Track*: KLT (pyramidal Lucas-Kanade) carries the 2D features from the previous left image into
+   the current one, with a forward-backward check; each feature keeps the 3D point it was given at
+   its keyframe.
+2. *Pose*: ``cv2.solvePnPRansac`` (keyframe 3D points, current 2D points) then
+   ``cv2.solvePnPRefineLM`` on the inliers gives ``T_kf_curr``; the step reported is
+   ``T_prev_curr = inv(T_kf_prev) @ T_kf_curr``. Measuring against the keyframe rather than the
+   previous frame keeps the depth of each point fixed between keyframes, so small steps do not
+   accumulate triangulation noise.
+3. *Keyframe*: when too few inliers remain, or the camera has moved or turned enough since the
+   keyframe, the current frame becomes the keyframe: features are replenished (GFTT or FAST bucketed
+   over a grid, away from the surviving ones), matched left->right by KLT constrained to the same
+   row, and triangulated from disparity (``Z = fx * b / d``).
+
+Frames are in the camera optical frame (x right, y down, z forward) of the rectified left camera.
+A step that cannot be measured has ``ok=False`` and a ``reason``; the tracker then restarts from the
+current frame so the next step can be measured again.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from slam import se3
+from slam.camera import StereoCamera
+from slam.datasets.base import StereoSource
+from slam.errors import ConfigError
+from slam.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+
+NDArrayF = npt.NDArray[np.float64]
+Image = npt.NDArray[np.uint8]
+VoReason = Literal["ok", "first_frame", "few_features", "few_inliers"]
+
+
+@dataclass
+class VoConfig:
+    """Stereo VO settings; pixels refer to the rectified left image."""
+
+    max_features: int = 300
+    """Features kept per keyframe after bucketing (count)."""
+    detector: Literal["gftt", "fast"] = "gftt"
+    """Corner detector: Shi-Tomasi ``cv2.goodFeaturesToTrack`` or ``cv2.FastFeatureDetector``."""
+    gftt_quality: float = 0.01
+    """GFTT quality level: fraction of the strongest corner's min eigenvalue (unitless)."""
+    min_distance_px: float = 10.0
+    """Minimum distance between features, also the exclusion radius around surviving ones (px)."""
+    fast_threshold: int = 20
+    """FAST intensity threshold (grey levels)."""
+    grid_rows: int = 6
+    """Bucketing grid rows: features are spread evenly over grid_rows x grid_cols cells."""
+    grid_cols: int = 8
+    """Bucketing grid columns."""
+    klt_window_px: int = 21
+    """KLT window side (px, odd)."""
+    klt_levels: int = 3
+    """KLT pyramid levels above the base image (count)."""
+    klt_iterations: int = 30
+    """KLT iterations per level (count)."""
+    fb_max_px: float = 1.0
+    """Forward-backward KLT check: max distance of a point tracked there and back (px)."""
+    stereo_row_tol_px: float = 1.5
+    """Stereo matches must lie on the same rectified row within this tolerance (px)."""
+    min_disparity_px: float = 1.0
+    """Smallest disparity triangulated (px); sets the farthest depth, fx * b / this."""
+    max_disparity_px: float = 160.0
+    """Largest disparity accepted (px); sets the nearest depth."""
+    min_tracked: int = 20
+    """Fewer features tracked into a frame than this gives ``reason='few_features'`` (count)."""
+    min_inliers: int = 15
+    """Fewer PnP inliers than this gives ``reason='few_inliers'`` (count)."""
+    ransac_reproj_px: float = 2.0
+    """PnP RANSAC inlier threshold on reprojection error (px)."""
+    ransac_iterations: int = 100
+    """PnP RANSAC iterations (count)."""
+    ransac_confidence: float = 0.999
+    """PnP RANSAC confidence (probability)."""
+    sigma_px: float = 1.0
+    """Assumed 1-sigma image noise of a tracked feature for the step covariance (px)."""
+    kf_min_inlier_ratio: float = 0.6
+    """New keyframe when inliers fall below this fraction of the keyframe's features."""
+    kf_min_inliers: int = 80
+    """New keyframe when inliers fall below this count."""
+    kf_max_translation_m: float = 0.5
+    """New keyframe when the camera has moved this far from the keyframe (m)."""
+    kf_max_rotation_deg: float = 10.0
+    """New keyframe when the camera has turned this much from the keyframe (deg)."""
+
+    def __post_init__(self) -> None:
+        if self.detector not in ("gftt", "fast"):
+            raise ConfigError(f"VoConfig.detector: must be gftt|fast, got {self.detector!r}")
+        positive = {
+            "max_features": self.max_features, "min_distance_px": self.min_distance_px, "grid_rows": self.grid_rows,
+            "grid_cols": self.grid_cols, "klt_window_px": self.klt_window_px, "klt_iterations": self.klt_iterations,
+            "fb_max_px": self.fb_max_px, "stereo_row_tol_px": self.stereo_row_tol_px,
+            "min_disparity_px": self.min_disparity_px, "ransac_reproj_px": self.ransac_reproj_px,
+            "ransac_iterations": self.ransac_iterations, "sigma_px": self.sigma_px,
+            "kf_max_translation_m": self.kf_max_translation_m, "kf_max_rotation_deg": self.kf_max_rotation_deg,
+        }  # fmt: skip
+        for name, value in positive.items():
+            if not value > 0:
+                raise ConfigError(f"VoConfig.{name}: must be > 0, got {value}")
+        if self.max_disparity_px <= self.min_disparity_px:
+            raise ConfigError(
+                f"VoConfig.max_disparity_px: must exceed min_disparity_px ({self.min_disparity_px}), got {self.max_disparity_px}"
+            )
+        if self.min_inliers < 6:
+            raise ConfigError(f"VoConfig.min_inliers: PnP RANSAC needs >= 6 points, got {self.min_inliers}")
+        if not 0 < self.ransac_confidence < 1 or not 0 <= self.kf_min_inlier_ratio <= 1:
+            raise ConfigError("VoConfig: ransac_confidence must be in (0, 1) and kf_min_inlier_ratio in [0, 1]")
+        if self.klt_levels < 0 or self.klt_window_px % 2 == 0:
+            raise ConfigError(f"VoConfig.klt_window_px/klt_levels: need an odd window and levels >= 0, got "
+                              f"{self.klt_window_px}/{self.klt_levels}")  # fmt: skip
+
+
+@dataclass
+class VoStep:
+    """The motion measured from the previous frame to this one.
+
+    ``T_prev_curr`` (4,4): pose of the current left camera in the previous one (optical frames);
+    identity when ``ok`` is False. ``cov`` (6,6): covariance of a right perturbation
+    ``T_prev_curr @ Exp(xi)``, ``xi = [rot (rad), trans (m)]`` (GTSAM Pose3 order, rotation first);
+    None when ``ok`` is False. ``timings_ms`` per stage (detect, stereo, track, pnp, total).
+    """
+
+    stamp: float
+    T_prev_curr: NDArrayF
+    ok: bool
+    reason: VoReason
+    n_tracked: int = 0
+    n_inliers: int = 0
+    cov: NDArrayF | None = None
+    keyframe: bool = False
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class _Keyframe:
+    """Features of the current keyframe: 3D points in the keyframe's camera, and their 2D track."""
+
+    points_kf: NDArrayF  # (N,3) metres
+    n_initial: int
+
+
+class StereoVO:
+    """Stereo VO over rectified pairs of one :class:`StereoCamera` (see the module docstring)."""
+
+    def __init__(self, camera: StereoCamera, config: VoConfig | None = None) -> None:
+        self.camera = camera
+        self.config = config or VoConfig()
+        cam = camera.left
+        self.K = cam.K
+        self._fx, self._fy, self._cx, self._cy = cam.fx, cam.fy, cam.cx, cam.cy
+        c = self.config
+        self._klt = dict(
+            winSize=(c.klt_window_px, c.klt_window_px),
+            maxLevel=c.klt_levels,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, c.klt_iterations, 0.01),
+        )
+        self._fast = cv2.FastFeatureDetector.create(threshold=c.fast_threshold, nonmaxSuppression=True)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all state; the next frame is treated as the first."""
+        self._prev_left: Image | None = None
+        self._kf: _Keyframe | None = None
+        self._pts_prev = np.zeros((0, 2), np.float32)  # (N,2) tracked features in the previous left image
+        self._T_kf_prev = np.eye(4)
+
+    # --- public --------------------------------------------------------------------------------------
+    def process(self, stamp: float, left: Image, right: Image) -> VoStep:
+        """Measure the motion from the previous frame to this rectified pair (H,W uint8 each)."""
+        if left.shape != right.shape or left.ndim != 2:
+            raise ConfigError(f"StereoVO.process: need two equal-size grayscale images, got {left.shape} and {right.shape}")
+        t0 = time.perf_counter()
+        times: dict[str, float] = {"detect": 0.0, "stereo": 0.0, "track": 0.0, "pnp": 0.0}
+        prev_left, kf = self._prev_left, self._kf
+        self._prev_left = left
+
+        def finish(step: VoStep) -> VoStep:
+            times["total"] = (time.perf_counter() - t0) * 1e3
+            step.timings_ms = times
+            return step
+
+        if prev_left is None or kf is None:
+            reason: VoReason = "first_frame" if prev_left is None else "few_features"
+            made = self._new_keyframe(left, right, np.zeros((0, 2), np.float32), times)
+            return finish(VoStep(stamp, np.eye(4), False, reason, keyframe=made))
+
+        # 1. Track the features from the previous left image.
+        ts = time.perf_counter()
+        pts_curr, good = self._track(prev_left, left, self._pts_prev)
+        times["track"] = (time.perf_counter() - ts) * 1e3
+        n_tracked = int(good.sum())
+        if n_tracked < self.config.min_tracked:
+            made = self._new_keyframe(left, right, np.zeros((0, 2), np.float32), times)
+            return finish(VoStep(stamp, np.eye(4), False, "few_features", n_tracked, keyframe=made))
+        points_kf, pts_curr = kf.points_kf[good], pts_curr[good]
+
+        # 2. Pose of the current frame in the keyframe.
+        ts = time.perf_counter()
+        T_kf_curr, inliers = self._pnp(points_kf, pts_curr)
+        times["pnp"] = (time.perf_counter() - ts) * 1e3
+        if T_kf_curr is None or len(inliers) < self.config.min_inliers:
+            made = self._new_keyframe(left, right, np.zeros((0, 2), np.float32), times)
+            return finish(VoStep(stamp, np.eye(4), False, "few_inliers", n_tracked, len(inliers), keyframe=made))
+        points_kf, pts_curr = points_kf[inliers], pts_curr[inliers]
+        cov = self._covariance(se3.transform_points(se3.inv(T_kf_curr), points_kf))
+        T_prev_curr = se3.inv(self._T_kf_prev) @ T_kf_curr
+
+        # 3. Keep the inliers; start a new keyframe when the rules say so.
+        kf.points_kf = points_kf
+        self._pts_prev = pts_curr.astype(np.float32)
+        self._T_kf_prev = T_kf_curr
+        made = False
+        if self._needs_keyframe(kf, T_kf_curr, len(inliers)):
+            made = self._new_keyframe(left, right, self._pts_prev, times)
+        return finish(VoStep(stamp, T_prev_curr, True, "ok", n_tracked, len(inliers), cov, made))
+
+    # --- stages --------------------------------------------------------------------------------------
+    def _track(
+        self, img0: Image, img1: Image, pts0: npt.NDArray[np.float32]
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+        """KLT ``pts0`` (N,2) from img0 to img1 with a forward-backward check: positions and a mask."""
+        if len(pts0) == 0:
+            return pts0.copy(), np.zeros(0, bool)
+        p0 = pts0.reshape(-1, 1, 2)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, None, **self._klt)  # type: ignore[call-overload]
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, None, **self._klt)  # type: ignore[call-overload]
+        p1 = p1.reshape(-1, 2)
+        fb = np.linalg.norm(p0b.reshape(-1, 2) - pts0, axis=1)
+        h, w = img1.shape
+        inside = (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+        good = (st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < self.config.fb_max_px) & inside
+        return p1.astype(np.float32), good
+
+    def _detect(self, img: Image, existing: npt.NDArray[np.float32], n_wanted: int) -> npt.NDArray[np.float32]:
+        """Up to ``n_wanted`` new corners (N,2), bucketed over the grid, away from ``existing``."""
+        c = self.config
+        if n_wanted <= 0:
+            return np.zeros((0, 2), np.float32)
+        mask = np.full(img.shape, 255, np.uint8)
+        r = int(round(c.min_distance_px))
+        for x, y in existing:
+            cv2.circle(mask, (int(round(x)), int(round(y))), r, 0, -1)
+        if c.detector == "gftt":
+            # Ask for more than needed: bucketing below thins dense cells. Sorted strongest first.
+            found = cv2.goodFeaturesToTrack(img, 4 * n_wanted, c.gftt_quality, c.min_distance_px, mask=mask, blockSize=5)
+            pts = np.zeros((0, 2), np.float32) if found is None else found.reshape(-1, 2).astype(np.float32)
+        else:
+            kps = sorted(self._fast.detect(img, mask), key=lambda k: -k.response)
+            pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+        if len(pts) == 0:
+            return pts
+        # Grid bucketing, round robin: the strongest corner of every cell, then the second of every
+        # cell, ... so texture-poor cells still get theirs and rich cells fill the rest of the budget.
+        h, w = img.shape
+        cell = (np.minimum((pts[:, 1] * c.grid_rows / h).astype(int), c.grid_rows - 1) * c.grid_cols
+                + np.minimum((pts[:, 0] * c.grid_cols / w).astype(int), c.grid_cols - 1))  # fmt: skip
+        order = np.argsort(cell, kind="stable")  # stable keeps the strength order inside a cell
+        sorted_cells = cell[order]
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order)) - np.searchsorted(sorted_cells, sorted_cells, side="left")
+        keep = np.lexsort((np.arange(len(pts)), rank))[:n_wanted]  # by rank in cell, then by strength
+        return pts[keep]
+
+    def _stereo(self, left: Image, right: Image, pts: npt.NDArray[np.float32]) -> tuple[NDArrayF, npt.NDArray[np.bool_]]:
+        """Match ``pts`` (N,2) left->right along rows and triangulate: points (N,3) m and a mask."""
+        c = self.config
+        pts_r, good = self._track(left, right, pts)
+        disparity = pts[:, 0] - pts_r[:, 0]
+        good &= np.abs(pts_r[:, 1] - pts[:, 1]) <= c.stereo_row_tol_px
+        good &= (disparity >= c.min_disparity_px) & (disparity <= c.max_disparity_px)
+        z = self._fx * self.camera.baseline_m / np.where(good, disparity, 1.0)
+        points = np.column_stack([(pts[:, 0] - self._cx) * z / self._fx, (pts[:, 1] - self._cy) * z / self._fy, z])
+        return points.astype(np.float64), good
+
+    def _new_keyframe(self, left: Image, right: Image, kept: npt.NDArray[np.float32], times: dict[str, float]) -> bool:
+        """Make the current frame the keyframe from ``kept`` (N,2) features plus new ones; False if too few."""
+        ts = time.perf_counter()
+        new = self._detect(left, kept, self.config.max_features - len(kept))
+        pts = np.vstack([kept.reshape(-1, 2), new]).astype(np.float32)
+        times["detect"] += (time.perf_counter() - ts) * 1e3
+        ts = time.perf_counter()
+        points, good = self._stereo(left, right, pts)
+        times["stereo"] += (time.perf_counter() - ts) * 1e3
+        self._T_kf_prev = np.eye(4)
+        if int(good.sum()) < self.config.min_tracked:
+            log.debug("keyframe: only %d stereo points (< min_tracked %d)", int(good.sum()), self.config.min_tracked)
+            self._kf, self._pts_prev = None, np.zeros((0, 2), np.float32)
+            return False
+        self._kf = _Keyframe(points[good], int(good.sum()))
+        self._pts_prev = pts[good]
+        return True
+
+    def _pnp(self, points_kf: NDArrayF, pts: npt.NDArray[np.float32]) -> tuple[NDArrayF | None, npt.NDArray[np.intp]]:
+        """``T_kf_curr`` from 3D keyframe points (N,3) seen at ``pts`` (N,2), and the inlier indices."""
+        c = self.config
+        none = np.zeros(0, np.intp)
+        if len(points_kf) < 6:
+            return None, none
+        # Start RANSAC's final fit from the last pose: solvePnP wants T_curr_kf (x_cam = R X + t).
+        T_guess = se3.inv(self._T_kf_prev)
+        rvec0, _ = cv2.Rodrigues(T_guess[:3, :3])
+        tvec0 = T_guess[:3, 3].reshape(3, 1).copy()
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            points_kf, pts.astype(np.float64), self.K, None, rvec0, tvec0, useExtrinsicGuess=True,
+            iterationsCount=c.ransac_iterations, reprojectionError=c.ransac_reproj_px,
+            confidence=c.ransac_confidence, flags=cv2.SOLVEPNP_ITERATIVE,
+        )  # fmt: skip
+        if not ok or inl is None or len(inl) < 6:
+            return None, none if inl is None else inl.reshape(-1).astype(np.intp)
+        inliers = inl.reshape(-1).astype(np.intp)
+        rvec, tvec = cv2.solvePnPRefineLM(points_kf[inliers], pts[inliers].astype(np.float64), self.K, None, rvec, tvec)
+        # Re-select inliers with the refined pose, so a loose RANSAC set does not survive to the next frame.
+        R, _ = cv2.Rodrigues(rvec)
+        T_curr_kf = se3.make_T(R, tvec.reshape(3))
+        p_curr = se3.transform_points(T_curr_kf, points_kf)
+        in_front = p_curr[:, 2] > 1e-6
+        proj = self.camera.left.project(np.where(in_front[:, None], p_curr, 1.0))
+        err = np.linalg.norm(proj - pts, axis=1)
+        inliers = np.where(in_front & (err < c.ransac_reproj_px))[0]
+        return se3.inv(T_curr_kf), inliers
+
+    def _covariance(self, points_curr: NDArrayF) -> NDArrayF:
+        """sigma_px^2 (J^T J)^-1 of the reprojection of ``points_curr`` (N,3), current camera frame.
+
+        Perturbing ``T_kf_curr @ Exp(xi)``, xi = [w, v], moves a point seen in the current camera by
+        ``p' = Exp(-xi) p ~ p + [p]x w - v``; J = J_proj @ [[p]x, -I]. Rotation first (GTSAM order).
+        It is the same for ``T_prev_curr`` (a fixed left factor). Point depth noise is not included.
+        """
+        x, y, z = points_curr[:, 0], points_curr[:, 1], points_curr[:, 2]
+        n = len(points_curr)
+        J_proj = np.zeros((n, 2, 3))
+        J_proj[:, 0, 0] = self._fx / z
+        J_proj[:, 0, 2] = -self._fx * x / z**2
+        J_proj[:, 1, 1] = self._fy / z
+        J_proj[:, 1, 2] = -self._fy * y / z**2
+        skew = np.zeros((n, 3, 3))
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -z, y, -x
+        skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = z, -y, x
+        J = np.einsum("nij,njk->nik", J_proj, np.concatenate([skew, -np.broadcast_to(np.eye(3), (n, 3, 3))], axis=2))
+        JtJ = np.einsum("nji,njk->ik", J, J)
+        cov = self.config.sigma_px**2 * np.linalg.pinv(JtJ)
+        return np.asarray(0.5 * (cov + cov.T), dtype=np.float64)
+
+    def _needs_keyframe(self, kf: _Keyframe, T_kf_curr: NDArrayF, n_inliers: int) -> bool:
+        c = self.config
+        return bool(
+            n_inliers < c.kf_min_inliers
+            or n_inliers < c.kf_min_inlier_ratio * kf.n_initial
+            or np.linalg.norm(T_kf_curr[:3, 3]) > c.kf_max_translation_m
+            or np.degrees(float(se3.rot_angle(T_kf_curr[:3, :3]))) > c.kf_max_rotation_deg
+        )
+
+
+def run_vo(source: StereoSource, config: VoConfig | None = None) -> tuple[Trajectory, list[VoStep]]:
+    """Chain :class:`StereoVO` over every frame of ``source``.
+
+    Returns the trajectory ``T_odom_cam`` (N,4,4; odom = the first left camera frame) at the frame
+    stamps and the N steps (the first is ``first_frame``). A failed step contributes identity, so the
+    trajectory holds still there; use ``VoStep.ok`` to know which intervals are measured.
+    """
+    vo = StereoVO(source.camera, config)
+    steps: list[VoStep] = []
+    poses = np.empty((len(source), 4, 4))
+    T_odom_cam = np.eye(4)
+    for i in range(len(source)):
+        frame = source[i]
+        step = vo.process(frame.stamp, frame.left, frame.right)
+        T_odom_cam = T_odom_cam @ step.T_prev_curr
+        poses[i] = T_odom_cam
+        steps.append(step)
+    n_bad = sum(not s.ok for s in steps[1:])
+    if n_bad:
+        log.info("run_vo: %d of %d steps failed (%s)", n_bad, len(steps) - 1,
+                 ", ".join(sorted({s.reason for s in steps[1:] if not s.ok})))  # fmt: skip
+    return Trajectory(np.asarray(source.stamps, np.float64), poses), steps

@@ -1,0 +1,195 @@
+"""slam.vo: stereo VO on rendered textured planes (known motion) and on real EuRoC frames vs the gyro."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import pytest
+from scipy.spatial.transform import Rotation
+
+from slam import se3
+from slam.camera import CameraModel, StereoCamera
+from slam.errors import ConfigError
+from slam.vo import StereoVO, VoConfig, run_vo
+
+NDArrayF = npt.NDArray[np.float64]
+EUROC = "euroc_v101_micro_stereo_imu"
+
+W, H = 640, 480
+CAMERA = StereoCamera(CameraModel(W, H, 400.0, 400.0, 320.0, 240.0), CameraModel(W, H, 400.0, 400.0, 320.0, 240.0), 0.12)
+
+
+# --- a tiny renderer: textured planes, warped exactly by their homographies -----------------------
+def _texture(rng: np.random.Generator, h: int, w: int) -> npt.NDArray[np.uint8]:
+    """Multi-octave blurred noise: corners at many scales, smooth enough not to alias (fixed seed)."""
+    out = np.zeros((h, w), np.float32)
+    for cells, amp in ((16, 1.0), (64, 0.7), (256, 0.5)):
+        small = rng.uniform(-1, 1, (max(2, h * cells // w), cells)).astype(np.float32)
+        out += amp * cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+    out = cv2.GaussianBlur(out, (0, 0), 1.0)
+    out = (out - out.min()) / (out.max() - out.min())
+    return np.asarray(np.clip(40 + 180 * out, 0, 255), np.uint8)
+
+
+class PlaneScene:
+    """A wall (z = 8 m) and a ground plane (y = +1.2 m, optical y is down) in the world = first camera."""
+
+    texel_m = 0.02
+
+    def __init__(self, seed: int = 7) -> None:
+        rng = np.random.default_rng(seed)
+        # (origin, axis s, axis t, normal n, offset c with n . X = c): texture pixel (j, i) -> o + j*s + i*t.
+        self.planes = [
+            (np.array([-10.0, -4.0, 8.0]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0]), 8.0,
+             _texture(rng, int(6.0 / self.texel_m), int(20.0 / self.texel_m))),
+            (np.array([-10.0, 1.2, -2.0]), np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), np.array([0, 1.0, 0]), 1.2,
+             _texture(rng, int(10.0 / self.texel_m), int(20.0 / self.texel_m))),
+        ]  # fmt: skip
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        self.rays_cam = np.stack([(u - 320.0) / 400.0, (v - 240.0) / 400.0, np.ones_like(u)], axis=-1)
+
+    def render(self, T_world_cam: NDArrayF) -> npt.NDArray[np.uint8]:
+        T_cam_world = se3.inv(T_world_cam)
+        R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
+        rays_world = self.rays_cam @ T_world_cam[:3, :3].T  # z-normalised rays in world axes
+        best_z = np.full((H, W), np.inf)
+        image = np.zeros((H, W), np.uint8)
+        for o, a, b, n, c, tex in self.planes:
+            # Depth along the optical axis where each pixel's ray meets the plane n . X = c.
+            denom = rays_world @ n
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z = (c - n @ T_world_cam[:3, 3]) / denom
+            z[~np.isfinite(z) | (z <= 0.1)] = np.inf
+            Hmg = CAMERA.left.K @ np.column_stack([R @ a * self.texel_m, R @ b * self.texel_m, R @ o + t])
+            warped = cv2.warpPerspective(tex, Hmg, (W, H), flags=cv2.INTER_LINEAR, borderValue=0)
+            closer = z < best_z
+            image[closer] = warped[closer]
+            best_z = np.minimum(best_z, z)
+        return image
+
+    def pair(self, T_world_cam: NDArrayF) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
+        return self.render(T_world_cam), self.render(T_world_cam @ CAMERA.T_left_right)
+
+
+def _motion(k: int) -> NDArrayF:
+    """Ground-truth T_world_cam of frame k: forward 0.15 m/frame, yaw 0.8 deg/frame, a little sway."""
+    R = Rotation.from_euler("yxz", [0.8 * k, 0.2 * np.sin(k), 0.1 * k], degrees=True).as_matrix()
+    return se3.make_T(R, [0.02 * np.sin(0.7 * k), 0.01 * k, 0.15 * k])
+
+
+@pytest.fixture(scope="module")
+def scene() -> PlaneScene:
+    return PlaneScene()
+
+
+def test_synthetic_motion_recovered(scene: PlaneScene) -> None:
+    n = 10
+    vo = StereoVO(CAMERA, VoConfig())
+    T_world_cam = np.eye(4)
+    for k in range(n):
+        left, right = scene.pair(_motion(k))
+        step = vo.process(0.1 * k, left, right)
+        if k == 0:
+            assert not step.ok and step.reason == "first_frame" and step.keyframe
+            continue
+        assert step.ok, f"step {k}: {step.reason}"
+        assert step.n_inliers >= 100
+        T_gt = se3.inv(_motion(k - 1)) @ _motion(k)
+        T_err = se3.inv(T_gt) @ step.T_prev_curr
+        rot_err_deg = np.degrees(float(se3.rot_angle(T_err[:3, :3])))
+        trans_err_m = float(np.linalg.norm(step.T_prev_curr[:3, 3] - T_gt[:3, 3]))
+        # Per step 0.15 m / 0.8 deg of true motion; measured <= 0.035 deg and <= 6 mm (wall at 8 m:
+        # disparity 6 px, so depth noise dominates). Tolerances 0.06 deg and 1 cm.
+        assert rot_err_deg < 0.06, f"step {k}: rotation error {rot_err_deg:.3f} deg"
+        assert trans_err_m < 0.01, f"step {k}: translation error {trans_err_m * 1e3:.1f} mm"
+        assert step.cov is not None and step.cov.shape == (6, 6)
+        assert np.all(np.linalg.eigvalsh(step.cov) > 0)
+        assert set(step.timings_ms) >= {"detect", "stereo", "track", "pnp", "total"}
+        T_world_cam = T_world_cam @ step.T_prev_curr
+    # Chained over 1.35 m and 7.2 deg (measured 1.6 cm, 0.12 deg): end pose within 3 cm and 0.25 deg.
+    T_end_err = se3.inv(_motion(n - 1)) @ T_world_cam
+    assert np.linalg.norm(T_end_err[:3, 3]) < 0.03
+    assert np.degrees(float(se3.rot_angle(T_end_err[:3, :3]))) < 0.25
+
+
+def test_blank_images_fail_with_reason(scene: PlaneScene) -> None:
+    vo = StereoVO(CAMERA)
+    left, right = scene.pair(_motion(0))
+    assert vo.process(0.0, left, right).keyframe
+    blank = np.full((H, W), 128, np.uint8)  # a blinded / textureless camera
+    step = vo.process(0.1, blank, blank)
+    assert not step.ok and step.reason == "few_features" and step.cov is None
+    np.testing.assert_array_equal(step.T_prev_curr, np.eye(4))
+    # Still blind: no keyframe to measure from.
+    assert vo.process(0.2, blank, blank).reason == "few_features"
+    # Texture returns: the first frame re-initialises, the next one is measured again.
+    assert not vo.process(0.3, *scene.pair(_motion(1))).ok
+    step = vo.process(0.4, *scene.pair(_motion(2)))
+    assert step.ok
+    T_gt = se3.inv(_motion(1)) @ _motion(2)
+    assert np.linalg.norm(step.T_prev_curr[:3, 3] - T_gt[:3, 3]) < 0.005
+
+
+def test_covariance_matches_numerical_jacobian() -> None:
+    """cov = sigma^2 (J^T J)^-1 with J the reprojection Jacobian of T @ Exp([w, v]) (rotation first)."""
+    rng = np.random.default_rng(1)
+    points_curr = np.column_stack([rng.uniform(-2, 2, 40), rng.uniform(-1, 1, 40), rng.uniform(3, 10, 40)])
+    vo = StereoVO(CAMERA, VoConfig(sigma_px=0.7))
+    cov = vo._covariance(points_curr)
+    T_kf_curr = se3.make_T(Rotation.from_rotvec([0.05, -0.1, 0.02]).as_matrix(), [0.3, -0.1, 0.5])
+    points_kf = se3.transform_points(T_kf_curr, points_curr)
+
+    def reproject(xi: NDArrayF) -> NDArrayF:
+        T = T_kf_curr @ se3.exp_se3(xi)
+        return CAMERA.left.project(se3.transform_points(se3.inv(T), points_kf)).reshape(-1)
+
+    eps = 1e-6
+    J = np.column_stack([(reproject(eps * e) - reproject(-eps * e)) / (2 * eps) for e in np.eye(6)])
+    np.testing.assert_allclose(cov, 0.7**2 * np.linalg.inv(J.T @ J), rtol=1e-4, atol=1e-12)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ConfigError, match="max_disparity_px"):
+        VoConfig(min_disparity_px=10.0, max_disparity_px=5.0)
+    with pytest.raises(ConfigError, match="min_inliers"):
+        VoConfig(min_inliers=3)
+
+
+# --- real images: EuRoC V1_01 snippet, rotation against the integrated gyro -------------------------
+def integrate_gyro(stamps: NDArrayF, gyro: NDArrayF, t0: float, t1: float) -> NDArrayF:
+    """R_b0_b1 from body-frame rates (N,3) rad/s over [t0, t1], midpoint rule, ends interpolated."""
+    inside = (stamps > t0) & (stamps < t1)
+    ts = np.concatenate([[t0], stamps[inside], [t1]])
+    w = np.column_stack([np.interp(ts, stamps, gyro[:, i]) for i in range(3)])
+    R = np.eye(3)
+    for k in range(len(ts) - 1):
+        R = R @ Rotation.from_rotvec(0.5 * (w[k] + w[k + 1]) * (ts[k + 1] - ts[k])).as_matrix()
+    return R
+
+
+def test_euroc_rotation_agrees_with_gyro(data_dir: Path) -> None:
+    from slam.datasets import EurocStereo
+
+    src = EurocStereo(data_dir / EUROC)
+    traj, steps = run_vo(src)
+    assert len(steps) == len(src) == 12
+    assert steps[0].reason == "first_frame"
+    assert all(s.ok for s in steps[1:]), [s.reason for s in steps]
+    assert min(s.n_inliers for s in steps[1:]) >= 50
+    imu = src.imu()
+    t0, t1 = float(src.stamps[0]), float(src.stamps[-1])
+    # V1_01 opens with the MAV at rest, and the raw gyro carries a bias of about 0.08 rad/s (4.6 deg/s,
+    # 2.5 deg over this 0.55 s snippet), far above the 0.5 deg asked. The snippet has no IMU before
+    # its first frame, so the bias is the mean rate over the second after the last frame (still at rest).
+    bias = imu.gyro[imu.stamps > t1].mean(axis=0)
+    R_b0_b1 = integrate_gyro(imu.stamps, imu.gyro - bias, t0, t1)
+    R_body_left = src.T_body_left[:3, :3]
+    R_c0_c1_gyro = R_body_left.T @ R_b0_b1 @ R_body_left  # same rotation, in the rectified left camera
+    R_c0_c1_vo = traj.poses[-1][:3, :3]
+    err_deg = np.degrees(float(se3.rot_angle(R_c0_c1_vo.T @ R_c0_c1_gyro)))
+    assert err_deg < 0.5, f"VO vs gyro rotation over the snippet: {err_deg:.3f} deg"
+    # The platform is at rest here, so the VO total rotation itself must be small too.
+    assert np.degrees(float(se3.rot_angle(R_c0_c1_vo))) < 0.5
