@@ -16,6 +16,7 @@ from slam.build import GraphConfig
 from slam.errors import ConfigError
 from slam.smoothers import BatchConfig, FixedLagConfig, Isam2Config, SmootherName
 from slam.trajectory import atomic_write_text
+from slam.vo import VoConfig
 
 
 @dataclass
@@ -30,6 +31,11 @@ class OptimizeConfig:
     batch: BatchConfig = field(default_factory=BatchConfig)
     isam2: Isam2Config = field(default_factory=Isam2Config)
     fixed_lag: FixedLagConfig = field(default_factory=FixedLagConfig)
+    vo: Literal["auto", "file", "images"] = "auto"
+    """Camera odometry: ``file`` reads ``odometry/vo_*.tum``; ``images`` runs the stereo VO on
+    ``cameras/<cam>/left|right``; ``auto`` takes the files when there are any, else the images."""
+    stereo_vo: VoConfig = field(default_factory=VoConfig)
+    """The stereo VO front end (``vo: images``)."""
     tags: Literal["none", "ungated", "gated"] = "gated"
     """Tag/QR priors in the fused graph: none, every sighting (ungated), or only aligned ones (gated)."""
     tag_ablation: bool = False

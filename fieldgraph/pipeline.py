@@ -138,6 +138,24 @@ class RunPipeline:
         self.gt = self.dataset.groundtruth() if self.dataset.has_groundtruth else None
         self.world = _load_world(self.run_dir)
         self.timings["load_s"] = time.perf_counter() - t0
+        self._image_vo()
+
+    def _image_vo(self) -> None:
+        """Replace the camera odometry by stereo VO on the images when the config asks for it."""
+        from fieldgraph import image_vo
+
+        mode = self.config.vo
+        if mode == "auto":
+            mode = "file" if self.dataset.odometry_files() or not image_vo.stereo_cameras(self.dataset) else "images"
+        self.vo_mode = mode
+        self.vo_runs: list[image_vo.CameraVo] = []
+        if mode != "images":
+            return
+        t0 = time.perf_counter()
+        self.vo_runs = image_vo.run_image_vo(self.dataset, config=self.config.stereo_vo)
+        rig = self.dataset.rig
+        self.inputs.odometry = [v.odometry(rig.cameras[v.camera].T_base_cam) for v in self.vo_runs]
+        self.timings["image_vo_s"] = time.perf_counter() - t0
 
     def _build(self) -> None:
         t0 = time.perf_counter()
@@ -281,9 +299,26 @@ class RunPipeline:
                 np.clip(self.main.trajectory.stamps, self.gt.stamps[0], self.gt.stamps[-1])), self.main.trajectory,
                 align="none" if self._georeferenced(self.main) else "se3")
         rep["gnss"] = _gnss_summary(self.inputs)
+        rep["vo"] = self._vo_report()
         if self.sightings is not None:
             rep["tags"] = {"mode": self.config.tags, "detection": self.sightings.as_dict(), "priors": self.tag_counts}
         return rep
+
+    def _vo_report(self) -> dict[str, Any]:
+        """Where camera odometry came from; for image VO, per camera: steps, failures, speed, drift."""
+        from fieldgraph import image_vo
+
+        out: dict[str, Any] = {"mode": self.vo_mode, "cameras": {}}
+        odo = {o.name: o for o in self.inputs.odometry}
+        for v in self.vo_runs:
+            entry = v.summary()
+            if self.gt is not None and v.source in odo:
+                entry["drift"] = image_vo.vo_drift(odo[v.source], self.gt)
+            out["cameras"][v.camera] = entry
+        if self.vo_mode == "file" and self.gt is not None:
+            for o in self.inputs.odometry:
+                out["cameras"][o.name] = {"source": o.name, "drift": image_vo.vo_drift(o, self.gt)}
+        return out
 
     def _sighting_artifacts(self) -> dict[str, Any] | None:
         """Every tag sighting with the base position it implies and what became of it (for rerun)."""

@@ -48,6 +48,10 @@ class GraphConfig:
     """Noise of each stereo VO source per step."""
     wheel_noise: OdomNoise = field(default_factory=_wheel_noise)
     """Noise of wheel odometry per step (planar: z, roll, pitch loose)."""
+    vo_cov_inflation: float = 3.0
+    """A VO source with measured step covariances (image VO): each sigma is the larger of the noise
+    model's and this factor times the measured one (the inlier-geometry covariance ignores depth
+    noise and biases, so it is optimistic); 0 ignores measured covariances."""
     motion_trans_m_per_s: float = 0.3
     """Constant-velocity bridge: translation sigma per second of the bridged step (m/s)."""
     motion_rot_rad_per_s: float = 0.1
@@ -61,6 +65,8 @@ class GraphConfig:
     def __post_init__(self) -> None:
         if self.keyframe_dt_s <= 0:
             raise ConfigError(f"keyframe_dt_s must be > 0 s, got {self.keyframe_dt_s}")
+        if self.vo_cov_inflation < 0:
+            raise ConfigError(f"vo_cov_inflation must be >= 0, got {self.vo_cov_inflation}")
         if self.sources is not None:
             bad = set(self.sources) - set(SOURCES)
             if bad:
@@ -169,10 +175,13 @@ def build_graph(inputs: GraphInputs, config: GraphConfig | None = None,
     n = len(stamps)
     # 2. Relative motion per source and step.
     per_source: dict[str, list[NDArrayF | None]] = {}
+    measured: dict[str, list[NDArrayF | None]] = {}
     noise_of: dict[str, OdomNoise] = {}
     for o in inputs.odometry:
         per_source[o.name] = o.relatives(stamps)
         noise_of[o.name] = cfg.vo_noise
+        if o.step_cov is not None and cfg.vo_cov_inflation > 0:
+            measured[o.name] = o.relative_covs(stamps)
     if inputs.wheel is not None:
         per_source["wheel"] = inputs.wheel.relatives(stamps)
         noise_of["wheel"] = cfg.wheel_noise
@@ -180,6 +189,15 @@ def build_graph(inputs: GraphInputs, config: GraphConfig | None = None,
         if name not in SOURCES:
             raise ConfigError(f"odometry source {name!r} is not a known source ({', '.join(ODOMETRY_SOURCES)})")
     used = [s for s in per_source if _enabled(s, cfg)]
+
+    def sigmas(s: str, i: int, T: NDArrayF) -> tuple[NDArrayF, NDArrayF]:
+        rot, trans = noise_of[s].sigmas(T)
+        C = measured[s][i] if s in measured else None
+        if C is not None:
+            sig = cfg.vo_cov_inflation * np.sqrt(np.clip(np.diag(C), 0.0, None))
+            rot, trans = np.maximum(rot, sig[:3]), np.maximum(trans, sig[3:])
+        return rot, trans
+
     # 3-4. Fused steps, bridges, initial chain.
     steps: list[OdomStepInfo] = []
     bridged: list[int] = []
@@ -192,7 +210,7 @@ def build_graph(inputs: GraphInputs, config: GraphConfig | None = None,
         for s in used:
             T = per_source[s][i]
             if T is not None:
-                rot, trans = noise_of[s].sigmas(T)
+                rot, trans = sigmas(s, i, T)
                 meas.append((T, _cov(rot, trans)))
                 names.append(s)
         dt = stamps[i + 1] - stamps[i]
@@ -231,7 +249,7 @@ def build_graph(inputs: GraphInputs, config: GraphConfig | None = None,
             T = per_source[s][i]
             if T is None:
                 continue
-            rot, trans = noise_of[s].sigmas(T)
+            rot, trans = sigmas(s, i, T)
             pg.add_between(i, i + 1, T, pose3_noise(rot_rad=rot, trans_m=trans), s, float(stamps[i + 1]))
             counts[s] += 1
     for i in bridged:

@@ -58,12 +58,21 @@ class OdomNoise:
 
 @dataclass
 class CameraOdometry:
-    """One VO source: its ``T_odom_cam`` trajectory and the camera extrinsic ``T_base_cam``."""
+    """One VO source: its ``T_odom_cam`` trajectory and the camera extrinsic ``T_base_cam``.
+
+    ``segments`` (N,) optional segment id per pose, non-decreasing: a VO that failed between two
+    frames starts a new segment at the second one even when the stamps are consecutive (image VO,
+    ``from_steps``). Long stamp gaps always start a segment as well. ``step_cov`` (N,6,6) optional
+    covariance of the measured step from pose n-1 to pose n (right perturbation, camera frame,
+    rotation first); row 0 and the first row of each segment are unused.
+    """
 
     name: str
     trajectory: Trajectory
     T_base_cam: NDArrayF
     max_gap_periods: float = 3.0
+    segments: npt.NDArray[np.int64] | None = None
+    step_cov: NDArrayF | None = None
 
     def __post_init__(self) -> None:
         st = self.trajectory.stamps
@@ -72,11 +81,47 @@ class CameraOdometry:
         dt = np.diff(st)
         self._period = float(np.median(dt))
         breaks = np.where(dt > self.max_gap_periods * self._period)[0]
-        # Segment id per pose: increments after every long gap.
-        self._segment = np.zeros(len(st), dtype=np.int64)
-        for b in breaks:
-            self._segment[b + 1:] += 1
+        # Segment id per pose: increments after every long gap and at every given segment change.
+        new_seg = np.zeros(len(st), dtype=np.int64)
+        new_seg[breaks + 1] = 1
+        if self.segments is not None:
+            seg = np.asarray(self.segments, dtype=np.int64).reshape(-1)
+            if len(seg) != len(st) or np.any(np.diff(seg) < 0):
+                raise ConfigError(f"odometry {self.name}: segments must be {len(st)} non-decreasing ids, got {seg.shape}")
+            new_seg[1:] |= (np.diff(seg) > 0).astype(np.int64)
+        self._segment = np.cumsum(new_seg)
+        if self.step_cov is not None and np.shape(self.step_cov) != (len(st), 6, 6):
+            raise ConfigError(f"odometry {self.name}: step_cov must be ({len(st)}, 6, 6), got {np.shape(self.step_cov)}")
         self._T_cam_base = se3.inv(self.T_base_cam)
+
+    @classmethod
+    def from_steps(cls, name: str, stamps: npt.ArrayLike, T_prev_curr: NDArrayF, ok: npt.ArrayLike,
+                   T_base_cam: NDArrayF, cov: NDArrayF | None = None) -> CameraOdometry:
+        """Chain frame-to-frame VO steps into a source: ``T_prev_curr`` (N,4,4) is the measured motion
+        from frame n-1 to n where ``ok[n]``; a step that was not measured (``ok[n]`` False, e.g. a
+        blinded camera) starts a new segment at frame n. ``cov`` (N,6,6) per-step covariances."""
+        st = np.asarray(stamps, dtype=np.float64).reshape(-1)
+        good = np.asarray(ok, dtype=bool).reshape(-1)
+        if T_prev_curr.shape != (len(st), 4, 4) or len(good) != len(st):
+            raise ConfigError(f"odometry {name}: need N stamps, (N,4,4) steps and N flags, got {len(st)}, "
+                              f"{T_prev_curr.shape}, {len(good)}")  # fmt: skip
+        poses = np.empty((len(st), 4, 4))
+        poses[0] = np.eye(4)
+        seg = np.zeros(len(st), dtype=np.int64)
+        for n in range(1, len(st)):
+            if good[n]:
+                poses[n] = poses[n - 1] @ T_prev_curr[n]
+                seg[n] = seg[n - 1]
+            else:
+                poses[n] = np.eye(4)  # a new segment, a new odom frame
+                seg[n] = seg[n - 1] + 1
+        return cls(name, Trajectory(st, poses), T_base_cam, segments=seg,
+                   step_cov=None if cov is None else np.asarray(cov, dtype=np.float64))
+
+    @property
+    def segment_ids(self) -> npt.NDArray[np.int64]:
+        """(N,) segment id of every pose."""
+        return self._segment
 
     @property
     def period_s(self) -> float:
@@ -125,6 +170,31 @@ class CameraOdometry:
                 continue
             T_ci_cj = se3.inv(T[n]) @ T[n + 1]
             out.append(self.T_base_cam @ T_ci_cj @ self._T_cam_base)
+        return out
+
+    def relative_covs(self, stamps: NDArrayF) -> list[NDArrayF | None]:
+        """Measured covariance (6,6) of every consecutive keyframe step of ``stamps`` in the base frame
+        (right perturbation of ``T_bi_bj``, rotation first), or None where there is no measured step
+        or no ``step_cov``. The frame steps whose stamps fall in ``(t_i, t_j]`` are composed:
+        ``cov_ij = sum_n Ad(inv(T_n_j)) C_n Ad(inv(T_n_j))^T``, then ``Ad(T_base_cam)`` maps it to the base.
+        """
+        if self.step_cov is None:
+            return [None] * (len(stamps) - 1)
+        st = self.trajectory.stamps
+        P = self.trajectory.poses
+        ad_bc = se3.adjoint(self.T_base_cam)
+        # Frames n with st[n] in (t_i, t_j]; a keyframe between two frames takes the frame after it.
+        idx = np.searchsorted(st, np.asarray(stamps) - 1e-9, side="left")
+        out: list[NDArrayF | None] = []
+        for a, b in zip(idx[:-1], idx[1:]):
+            if a >= len(st) or b >= len(st) or b <= a or self._segment[a] != self._segment[b]:
+                out.append(None)
+                continue
+            C = np.zeros((6, 6))
+            for n in range(a + 1, b + 1):
+                Ad = se3.adjoint(se3.inv(se3.inv(P[n]) @ P[b]))
+                C += Ad @ self.step_cov[n] @ Ad.T
+            out.append(ad_bc @ C @ ad_bc.T)
         return out
 
 

@@ -137,6 +137,19 @@ def log_se3(T: NDArrayF) -> NDArrayF:
     return np.asarray(gtsam.Pose3.Logmap(to_pose3(T)), dtype=np.float64)
 
 
+def adjoint(T: NDArrayF) -> NDArrayF:
+    """(6,6) adjoint of ``T`` for twists ``[omega, v]`` (rotation first, GTSAM's order):
+    ``T @ exp(xi) @ inv(T) = exp(adjoint(T) @ xi)``; so a right perturbation ``xi`` of ``A`` is the
+    right perturbation ``adjoint(inv(B)) @ xi`` of ``A @ B``."""
+    R, t = T[:3, :3], T[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = tx @ R
+    return A
+
+
 def interpolate(T_0: NDArrayF, T_1: NDArrayF, alpha: float) -> NDArrayF:
     """Interpolate between two poses: slerp on rotation, linear on translation (alpha in [0, 1])."""
     R = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T_0[:3, :3], T_1[:3, :3]])))([alpha])

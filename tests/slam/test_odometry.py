@@ -181,3 +181,60 @@ def test_odom_noise_grows_with_motion_and_has_floors() -> None:
     rot, trans = OdomNoise(planar=True).sigmas(se3.make_T(t=[1.0, 0.0, 0.0]))
     np.testing.assert_allclose(rot, [0.02, 0.02, 0.002])
     np.testing.assert_allclose(trans, [0.02, 0.02, 0.05])
+
+
+def _steps_of(T_odom_cam: np.ndarray) -> np.ndarray:
+    steps = np.empty_like(T_odom_cam)
+    steps[0] = np.eye(4)
+    steps[1:] = np.einsum("nij,njk->nik", se3.inv(T_odom_cam[:-1]), T_odom_cam[1:])
+    return steps
+
+
+def test_from_steps_breaks_segments_at_failed_steps_even_without_a_stamp_gap() -> None:
+    stamps = np.arange(0.0, 3.0, 0.1)
+    vo, T_w_b = _camera_odometry(stamps)
+    ok = np.ones(len(stamps), dtype=bool)
+    ok[10] = False  # the step 9 -> 10 was not measured
+    src = CameraOdometry.from_steps("vo_front", stamps, _steps_of(vo.trajectory.poses), ok, T_BASE_CAM)
+    assert src.segment_ids[9] == 0 and src.segment_ids[10] == 1 and src.segment_ids[-1] == 1
+    assert src.relative(float(stamps[9]), float(stamps[10])) is None
+    assert src.relative(float(stamps[5]), float(stamps[12])) is None
+    T = src.relative(float(stamps[10]), float(stamps[20]))
+    assert T is not None
+    np.testing.assert_allclose(T, se3.inv(T_w_b[10]) @ T_w_b[20], atol=1e-9)
+    rel = src.relatives(stamps[::5])
+    assert rel[1] is None and rel[2] is not None  # keyframes 5->10 cross the failure, 10->15 do not
+    assert [(round(a, 6), round(b, 6)) for a, b in src.gaps()] == [(0.9, 1.0)]
+
+
+def test_relative_covs_propagate_step_covariances_like_monte_carlo() -> None:
+    rng = np.random.default_rng(3)
+    stamps = np.arange(0.0, 1.01, 0.1)
+    vo, _ = _camera_odometry(stamps)
+    steps = _steps_of(vo.trajectory.poses)
+    L = np.diag([0.004, 0.002, 0.003, 0.01, 0.02, 0.005])
+    C = L @ L.T
+    cov = np.broadcast_to(C, (len(stamps), 6, 6)).copy()
+    src = CameraOdometry.from_steps("vo_front", stamps, steps, np.ones(len(stamps), bool), T_BASE_CAM, cov)
+    kf = stamps[[0, 10]]
+    (C_est,) = src.relative_covs(kf)
+    assert C_est is not None
+    T_nom = src.relatives(kf)[0]
+    assert T_nom is not None
+    # Perturb every step on the right, compose in the camera, map to the base, compare the spread.
+    samples = []
+    T_cb = se3.inv(T_BASE_CAM)
+    for _ in range(3000):
+        T = np.eye(4)
+        for n in range(1, 11):
+            T = T @ steps[n] @ se3.exp_se3(L @ rng.standard_normal(6))
+        samples.append(se3.log_se3(se3.inv(T_nom) @ (T_BASE_CAM @ T @ T_cb)))
+    C_mc = np.cov(np.array(samples).T)
+    np.testing.assert_allclose(np.sqrt(np.diag(C_est)), np.sqrt(np.diag(C_mc)), rtol=0.08)
+    # Without step covariances there is nothing measured.
+    assert vo.relative_covs(kf) == [None]
+
+
+def test_from_steps_rejects_mismatched_shapes() -> None:
+    with pytest.raises(ConfigError, match="need N stamps"):
+        CameraOdometry.from_steps("vo_front", np.arange(3.0), np.tile(np.eye(4), (2, 1, 1)), [True] * 3, T_BASE_CAM)

@@ -1,0 +1,220 @@
+"""Visual odometry from a run's images: stereo VO per camera -> graph odometry sources, and its report.
+
+``run_image_vo`` runs :class:`slam.vo.StereoVO` over ``cameras/<cam>/left|right`` of every stereo
+camera of the rig (one worker process per camera), and turns the steps into
+:class:`slam.odometry.CameraOdometry` sources named ``vo_front`` / ``vo_rear`` (``cam_<x>`` ->
+``vo_<x>``) with the measured step covariances. A step the VO could not measure (glare, no
+texture, few inliers) starts a new segment, so the graph never sees motion across it; the
+builder then bridges the keyframe steps no source covers (wheel odometry, else a constant-velocity
+``motion`` factor) and its report lists them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from slam import se3
+from slam.datasets import RunFolder
+from slam.errors import DatasetError
+from slam.odometry import CameraOdometry
+from slam.trajectory import Trajectory
+from slam.vo import VoConfig
+
+log = logging.getLogger(__name__)
+NDArrayF = npt.NDArray[np.float64]
+
+#: Steps of one camera already computed in this process, by image content (the demo's presets share images).
+_CACHE: dict[tuple[str, str, str], dict[str, Any]] = {}
+
+
+@dataclass
+class CameraVo:
+    """What the VO measured for one camera."""
+
+    camera: str
+    source: str
+    stamps: NDArrayF
+    T_prev_curr: NDArrayF
+    ok: npt.NDArray[np.bool_]
+    cov: NDArrayF
+    reasons: list[str]
+    n_inliers: npt.NDArray[np.int64]
+    timings_ms: dict[str, list[float]] = field(default_factory=dict)
+    unpaired: int = 0
+
+    def odometry(self, T_base_cam: NDArrayF) -> CameraOdometry:
+        return CameraOdometry.from_steps(self.source, self.stamps, self.T_prev_curr, self.ok, T_base_cam, self.cov)
+
+    def failed_intervals(self) -> list[tuple[float, float, str]]:
+        """(first failed stamp, next measured stamp, reason) of every run of failed steps after the first frame."""
+        out: list[tuple[float, float, str]] = []
+        n = len(self.stamps)
+        i = 1
+        while i < n:
+            if self.ok[i]:
+                i += 1
+                continue
+            j = i
+            while j < n and not self.ok[j]:
+                j += 1
+            reasons = sorted({self.reasons[k] for k in range(i, j)})
+            out.append((float(self.stamps[i]), float(self.stamps[min(j, n - 1)]), "+".join(reasons)))
+            i = j
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        fails: dict[str, int] = {}
+        for r, ok in zip(self.reasons[1:], self.ok[1:]):
+            if not ok:
+                fails[r] = fails.get(r, 0) + 1
+        tm = {k: float(np.median(v)) for k, v in self.timings_ms.items() if v}
+        good = self.ok[1:]
+        return {
+            "camera": self.camera,
+            "source": self.source,
+            "n_frames": int(len(self.stamps)),
+            "n_steps_ok": int(good.sum()),
+            "n_steps_failed": int((~good).sum()),
+            "failures_by_reason": fails,
+            "failed_intervals": [{"start": a, "end": b, "reason": r} for a, b, r in self.failed_intervals()],
+            "median_inliers": float(np.median(self.n_inliers[1:][good])) if good.any() else 0.0,
+            "median_ms": tm,
+            "fps": float(1e3 / tm["total"]) if tm.get("total") else float("nan"),
+            "unpaired_left_images": self.unpaired,
+        }
+
+
+def stereo_cameras(run: RunFolder) -> list[str]:
+    """Stereo cameras of the rig that have stereo pairs on disk, in rig order."""
+    out = []
+    for name, cam in run.rig.cameras.items():
+        if cam.kind == "stereo" and run.images(name, "left") and run.images(name, "right"):
+            out.append(name)
+    return out
+
+
+def source_name(camera: str) -> str:
+    """``cam_front`` -> ``vo_front`` (the graph source of a camera's VO)."""
+    return "vo_" + camera.removeprefix("cam_")
+
+
+def _content_key(run: RunFolder, camera: str) -> str:
+    h = hashlib.sha1()
+    for stream in ("left", "right"):
+        for stamp, p in run.images(camera, stream):
+            h.update(f"{stamp:.9f}".encode())
+            h.update(hashlib.sha1(p.read_bytes()).digest())
+    return h.hexdigest()
+
+
+def _run_camera(run_path: str, camera: str, config: VoConfig) -> dict[str, Any]:
+    """Worker: the VO over one camera's pairs (runs in its own process, one OpenCV thread)."""
+    import cv2
+
+    from slam.vo import StereoVO
+
+    cv2.setNumThreads(1)
+    src = RunFolder(run_path).stereo_source(camera)
+    vo = StereoVO(src.camera, config)
+    n = len(src)
+    T = np.empty((n, 4, 4))
+    cov = np.zeros((n, 6, 6))
+    ok = np.zeros(n, dtype=bool)
+    inl = np.zeros(n, dtype=np.int64)
+    reasons: list[str] = []
+    timings: dict[str, list[float]] = {}
+    for i in range(n):
+        fr = src[i]
+        step = vo.process(fr.stamp, fr.left, fr.right)
+        T[i] = step.T_prev_curr
+        ok[i] = step.ok
+        inl[i] = step.n_inliers
+        if step.cov is not None:
+            cov[i] = step.cov
+        reasons.append(step.reason)
+        for k, v in step.timings_ms.items():
+            timings.setdefault(k, []).append(v)
+    return {"stamps": src.stamps.copy(), "T": T, "ok": ok, "cov": cov, "reasons": reasons, "inliers": inl,
+            "timings": timings, "unpaired": src.unpaired}
+
+
+def run_image_vo(run: RunFolder, cameras: Sequence[str] | None = None, config: VoConfig | None = None,
+                 workers: int | None = None) -> list[CameraVo]:
+    """Stereo VO on every stereo camera (or ``cameras``) of ``run``; one worker process per camera."""
+    cfg = config or VoConfig()
+    cams = list(cameras) if cameras is not None else stereo_cameras(run)
+    if not cams:
+        raise DatasetError(f"{run.path}: no stereo images to run VO on (cameras/<name>/left|right/<stamp_ns>.png)")
+    keys = {c: (str(c), _content_key(run, c), repr(cfg)) for c in cams}
+    todo = [c for c in cams if keys[c] not in _CACHE]
+    t0 = time.perf_counter()
+    if todo:
+        n_workers = min(len(todo), workers or min(2, os.cpu_count() or 1))
+        if n_workers > 1:
+            with ProcessPoolExecutor(n_workers, mp_context=get_context("fork")) as ex:
+                futures = {c: ex.submit(_run_camera, str(run.path), c, cfg) for c in todo}
+                results = {c: f.result() for c, f in futures.items()}
+        else:
+            results = {c: _run_camera(str(run.path), c, cfg) for c in todo}
+        for c, r in results.items():
+            _CACHE[keys[c]] = r
+        log.info("image VO on %s: %.1f s", ", ".join(todo), time.perf_counter() - t0)
+    out = []
+    for c in cams:
+        r = _CACHE[keys[c]]
+        out.append(CameraVo(c, source_name(c), r["stamps"], r["T"], r["ok"], r["cov"], r["reasons"], r["inliers"],
+                            r["timings"], r["unpaired"]))
+    return out
+
+
+def base_trajectory(odom: CameraOdometry) -> list[Trajectory]:
+    """The VO's base trajectory ``T_odom_base`` per segment (segments of >= 2 poses)."""
+    T_cam_base = se3.inv(odom.T_base_cam)
+    seg = odom.segment_ids
+    out = []
+    for s in np.unique(seg):
+        m = seg == s
+        if m.sum() >= 2:
+            tr = odom.trajectory[m]
+            out.append(Trajectory(tr.stamps, tr.poses @ T_cam_base))
+    return out
+
+
+def vo_drift(odom: CameraOdometry, gt: Trajectory, lengths_m: Sequence[float] = (10.0, 20.0, 30.0, 40.0, 50.0)
+             ) -> dict[str, Any]:
+    """KITTI-style drift of one VO source against ``gt`` (``T_world_base``), over its segments.
+
+    Segments are scored separately (no motion is defined across them) and the per-length errors of all
+    segments are averaged, weighted by their counts; lengths longer than every segment are skipped."""
+    from eval import metrics
+
+    t_sum = r_sum = 0.0
+    n_all = 0
+    for tr in base_trajectory(odom):
+        inside = (tr.stamps >= gt.stamps[0]) & (tr.stamps <= gt.stamps[-1])
+        tr = tr[inside]
+        if len(tr) < 2:
+            continue
+        ref = gt.interpolate(tr.stamps)
+        fit = [L for L in lengths_m if L < ref.distances()[-1]]
+        if not fit:
+            continue
+        d = metrics.kitti_drift(ref, tr, fit, step_frames=1)
+        if d["n_segments"]:
+            t_sum += d["trans_pct"] * d["n_segments"]
+            r_sum += d["rot_deg_per_m"] * d["n_segments"]
+            n_all += d["n_segments"]
+    if not n_all:
+        return {"trans_pct": float("nan"), "rot_deg_per_m": float("nan"), "n_segments": 0}
+    return {"trans_pct": t_sum / n_all, "rot_deg_per_m": r_sum / n_all, "n_segments": n_all}
