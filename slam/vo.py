@@ -2,6 +2,9 @@
 
 Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
 
+0. *Check*: a cheap look at a 4x-downsampled left image before any tracking: mostly saturated or
+   washed out gives ``reason='glare'``, too little contrast or gradient energy ``'no_texture'``, so a
+   blinded camera is reported as such rather than as a tracking failure.
 1. *Track*: KLT (pyramidal Lucas-Kanade) carries the 2D features from the previous left image into
    the current one, with a forward-backward check; each feature keeps the 3D point it was given at
    its keyframe.
@@ -12,8 +15,12 @@ Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
    accumulate triangulation noise.
 3. *Keyframe*: when too few inliers remain, or the camera has moved or turned enough since the
    keyframe, the current frame becomes the keyframe: features are replenished (GFTT or FAST bucketed
-   over a grid, away from the surviving ones), matched left->right by KLT constrained to the same
-   row, and triangulated from disparity (``Z = fx * b / d``).
+   over a grid, away from the surviving ones), matched left->right along the same rectified row, and
+   triangulated from disparity (``Z = fx * b / d``). The stereo match first equalises the right
+   image's gain and offset to the left's (the two sensors of a pair often differ, EuRoC by ~10%),
+   then searches the row by normalized cross-correlation over the whole disparity range for an
+   integer disparity and refines it with KLT started there (``stereo_matcher='ncc'``); plain KLT
+   from zero disparity (``'klt'``) lost half the features on EuRoC.
 
 Frames are in the camera optical frame (x right, y down, z forward) of the rectified left camera.
 A step that cannot be measured has ``ok=False`` and a ``reason``; the tracker then restarts from the
@@ -41,7 +48,10 @@ log = logging.getLogger(__name__)
 
 NDArrayF = npt.NDArray[np.float64]
 Image = npt.NDArray[np.uint8]
-VoReason = Literal["ok", "first_frame", "few_features", "few_inliers"]
+VoReason = Literal["ok", "first_frame", "few_features", "few_inliers", "glare", "no_texture"]
+"""Why a step is (not) measured: ``first_frame``; ``few_features``: too few features tracked (or no
+keyframe to measure from); ``few_inliers``: PnP found too few inliers; ``glare``: the left image is
+mostly saturated or washed out; ``no_texture``: too little contrast, gradient energy or corners."""
 
 
 @dataclass
@@ -70,6 +80,18 @@ class VoConfig:
     """KLT iterations per level (count)."""
     fb_max_px: float = 1.0
     """Forward-backward KLT check: max distance of a point tracked there and back (px)."""
+    stereo_matcher: Literal["ncc", "klt"] = "ncc"
+    """Left->right matching: NCC search along the row then KLT refinement, or KLT from zero disparity."""
+    stereo_gain_compensation: bool = True
+    """Scale and offset the right image to the left's mean and std before matching."""
+    stereo_ncc_half_px: int = 5
+    """NCC search: half side of the square patch (px); the patch is 2 * this + 1 wide."""
+    stereo_min_ncc: float = 0.8
+    """NCC search: best correlation must reach this (unitless, -1..1)."""
+    stereo_refine_levels: int = 0
+    """KLT pyramid levels for the refinement after the NCC search (count)."""
+    stereo_refine_max_px: float = 1.5
+    """The refined disparity may move this far from the NCC integer disparity (px)."""
     stereo_row_tol_px: float = 1.5
     """Stereo matches must lie on the same rectified row within this tolerance (px)."""
     min_disparity_px: float = 1.0
@@ -96,6 +118,19 @@ class VoConfig:
     """New keyframe when the camera has moved this far from the keyframe (m)."""
     kf_max_rotation_deg: float = 10.0
     """New keyframe when the camera has turned this much from the keyframe (deg)."""
+    glare_level: int = 250
+    """Image check: a pixel at or above this grey level counts as saturated (grey levels)."""
+    glare_max_fraction: float = 0.5
+    """Image check: ``glare`` when at least this fraction of the pixels is saturated."""
+    glare_mean_level: float = 200.0
+    """Image check: a low-contrast image this bright or brighter is ``glare`` (washed out), else
+    ``no_texture`` (grey levels)."""
+    min_contrast: float = 8.0
+    """Image check: below this standard deviation of the grey levels the image has no contrast."""
+    min_gradient: float = 4.0
+    """Image check: below this mean absolute gradient (|dx| + |dy| between neighbouring pixels of the
+    4x area-downsampled image, grey levels) the image has no texture. Sensor noise of 4 grey levels
+    gives ~2.3 there; EuRoC and KITTI frames give 15-30."""
 
     def __post_init__(self) -> None:
         if self.detector not in ("gftt", "fast"):
@@ -119,6 +154,22 @@ class VoConfig:
             raise ConfigError(f"VoConfig.min_inliers: PnP RANSAC needs >= 6 points, got {self.min_inliers}")
         if not 0 < self.ransac_confidence < 1 or not 0 <= self.kf_min_inlier_ratio <= 1:
             raise ConfigError("VoConfig: ransac_confidence must be in (0, 1) and kf_min_inlier_ratio in [0, 1]")
+        if self.stereo_matcher not in ("ncc", "klt"):
+            raise ConfigError(f"VoConfig.stereo_matcher: must be ncc|klt, got {self.stereo_matcher!r}")
+        if self.stereo_ncc_half_px < 1 or self.stereo_refine_levels < 0 or not self.stereo_refine_max_px > 0:
+            raise ConfigError(
+                "VoConfig: need stereo_ncc_half_px >= 1, stereo_refine_levels >= 0, stereo_refine_max_px > 0; got "
+                f"{self.stereo_ncc_half_px}, {self.stereo_refine_levels}, {self.stereo_refine_max_px}"
+            )
+        if not -1 < self.stereo_min_ncc < 1:
+            raise ConfigError(f"VoConfig.stereo_min_ncc: must be in (-1, 1), got {self.stereo_min_ncc}")
+        if not 0 < self.glare_level <= 255 or not 0 < self.glare_max_fraction <= 1:
+            raise ConfigError(f"VoConfig: need glare_level in (0, 255] and glare_max_fraction in (0, 1], got "
+                              f"{self.glare_level}, {self.glare_max_fraction}")  # fmt: skip
+        if self.min_contrast < 0 or self.min_gradient < 0:
+            raise ConfigError(
+                f"VoConfig: min_contrast and min_gradient must be >= 0, got {self.min_contrast}, {self.min_gradient}"
+            )
         if self.klt_levels < 0 or self.klt_window_px % 2 == 0:
             raise ConfigError(f"VoConfig.klt_window_px/klt_levels: need an odd window and levels >= 0, got "
                               f"{self.klt_window_px}/{self.klt_levels}")  # fmt: skip
@@ -131,7 +182,8 @@ class VoStep:
     ``T_prev_curr`` (4,4): pose of the current left camera in the previous one (optical frames);
     identity when ``ok`` is False. ``cov`` (6,6): covariance of a right perturbation
     ``T_prev_curr @ Exp(xi)``, ``xi = [rot (rad), trans (m)]`` (GTSAM Pose3 order, rotation first);
-    None when ``ok`` is False. ``timings_ms`` per stage (detect, stereo, track, pnp, total).
+    None when ``ok`` is False. ``reason`` says why (see :data:`VoReason`). ``timings_ms`` per stage
+    (check, detect, stereo, track, pnp, total).
     """
 
     stamp: float
@@ -177,6 +229,7 @@ class StereoVO:
         self._kf: _Keyframe | None = None
         self._pts_prev = np.zeros((0, 2), np.float32)  # (N,2) tracked features in the previous left image
         self._T_kf_prev = np.eye(4)
+        self._n_detected = 0  # features at the last keyframe attempt (kept + new corners)
 
     # --- public --------------------------------------------------------------------------------------
     def process(self, stamp: float, left: Image, right: Image) -> VoStep:
@@ -184,7 +237,7 @@ class StereoVO:
         if left.shape != right.shape or left.ndim != 2:
             raise ConfigError(f"StereoVO.process: need two equal-size grayscale images, got {left.shape} and {right.shape}")
         t0 = time.perf_counter()
-        times: dict[str, float] = {"detect": 0.0, "stereo": 0.0, "track": 0.0, "pnp": 0.0}
+        times: dict[str, float] = {"check": 0.0, "detect": 0.0, "stereo": 0.0, "track": 0.0, "pnp": 0.0}
         prev_left, kf = self._prev_left, self._kf
         self._prev_left = left
 
@@ -193,9 +246,18 @@ class StereoVO:
             step.timings_ms = times
             return step
 
+        # 0. A blinded or textureless camera: report it, drop the keyframe, measure nothing.
+        blind = self.check_image(left)
+        times["check"] = (time.perf_counter() - t0) * 1e3
+        if blind is not None:
+            self._kf, self._pts_prev = None, np.zeros((0, 2), np.float32)
+            return finish(VoStep(stamp, np.eye(4), False, blind))
+
         if prev_left is None or kf is None:
-            reason: VoReason = "first_frame" if prev_left is None else "few_features"
             made = self._new_keyframe(left, right, np.zeros((0, 2), np.float32), times)
+            reason: VoReason = "first_frame" if prev_left is None else "few_features"
+            if not made and self._n_detected < self.config.min_tracked:
+                reason = "no_texture"  # the image passed the cheap check but has too few corners
             return finish(VoStep(stamp, np.eye(4), False, reason, keyframe=made))
 
         # 1. Track the features from the previous left image.
@@ -227,6 +289,25 @@ class StereoVO:
         if self._needs_keyframe(kf, T_kf_curr, len(inliers)):
             made = self._new_keyframe(left, right, self._pts_prev, times)
         return finish(VoStep(stamp, T_prev_curr, True, "ok", n_tracked, len(inliers), cov, made))
+
+    def check_image(self, img: Image) -> VoReason | None:
+        """``'glare'``, ``'no_texture'`` or None (usable) for a grayscale image (H,W uint8).
+
+        Looks at a 4x area-downsampled copy (about 0.1 ms at 640x480): saturated fraction, grey-level
+        standard deviation and mean absolute gradient (see the ``glare_*``/``min_*`` config fields).
+        Averaging 4x4 blocks divides sensor noise by 4, so noise alone does not pass for texture.
+        """
+        c = self.config
+        h, w = img.shape
+        small = cv2.resize(img, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_AREA)
+        if float(np.count_nonzero(small >= c.glare_level)) >= c.glare_max_fraction * small.size:
+            return "glare"
+        mean, std = cv2.meanStdDev(small)
+        sf = small.astype(np.float32)
+        gradient = float(np.abs(np.diff(sf, axis=1)).mean() + np.abs(np.diff(sf, axis=0)).mean()) if min(sf.shape) > 1 else 0.0
+        if float(std[0, 0]) < c.min_contrast or gradient < c.min_gradient:
+            return "glare" if float(mean[0, 0]) >= c.glare_mean_level else "no_texture"
+        return None
 
     # --- stages --------------------------------------------------------------------------------------
     def _track(
@@ -278,7 +359,12 @@ class StereoVO:
     def _stereo(self, left: Image, right: Image, pts: npt.NDArray[np.float32]) -> tuple[NDArrayF, npt.NDArray[np.bool_]]:
         """Match ``pts`` (N,2) left->right along rows and triangulate: points (N,3) m and a mask."""
         c = self.config
-        pts_r, good = self._track(left, right, pts)
+        if c.stereo_gain_compensation:
+            right = _match_gain(left, right)
+        if c.stereo_matcher == "ncc":
+            pts_r, good = self._stereo_ncc(left, right, pts)
+        else:
+            pts_r, good = self._track(left, right, pts)
         disparity = pts[:, 0] - pts_r[:, 0]
         good &= np.abs(pts_r[:, 1] - pts[:, 1]) <= c.stereo_row_tol_px
         good &= (disparity >= c.min_disparity_px) & (disparity <= c.max_disparity_px)
@@ -286,10 +372,56 @@ class StereoVO:
         points = np.column_stack([(pts[:, 0] - self._cx) * z / self._fx, (pts[:, 1] - self._cy) * z / self._fy, z])
         return points.astype(np.float64), good
 
+    def _stereo_ncc(
+        self, left: Image, right: Image, pts: npt.NDArray[np.float32]
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+        """Right-image positions (N,2) of ``pts``: NCC row search for the integer disparity, then KLT.
+
+        The search covers disparities 0..max_disparity_px on the same row (rectified images); KLT
+        started at the NCC match (``OPTFLOW_USE_INITIAL_FLOW``) gives the sub-pixel position, and
+        must stay within ``stereo_refine_max_px`` of it. Sharing no pyramid-from-zero start with the
+        temporal tracker means large disparities (near points) and repetitive texture no longer
+        depend on the coarse pyramid levels.
+        """
+        c = self.config
+        n = len(pts)
+        if n == 0:
+            return pts.copy(), np.zeros(0, bool)
+        r = c.stereo_ncc_half_px
+        max_d = int(np.ceil(c.max_disparity_px))
+        h, w = left.shape
+        guess = np.zeros(n, np.float32)
+        score = np.full(n, -1.0)
+        xi = np.rint(pts[:, 0]).astype(int)
+        yi = np.rint(pts[:, 1]).astype(int)
+        for i in range(n):
+            x, y = xi[i], yi[i]
+            if y < r or y + r >= h or x < r or x + r >= w:
+                continue
+            x0 = max(0, x - max_d - r)
+            ncc = cv2.matchTemplate(right[y - r : y + r + 1, x0 : x + r + 1], left[y - r : y + r + 1, x - r : x + r + 1],
+                                    cv2.TM_CCOEFF_NORMED).reshape(-1)  # fmt: skip
+            k = int(np.argmax(ncc))
+            score[i] = ncc[k]
+            guess[i] = x - (x0 + r + k)  # integer disparity of the best patch
+        p0 = pts.reshape(-1, 1, 2)
+        p1 = p0.copy()
+        p1[:, 0, 0] -= guess
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(
+            left, right, p0, p1, winSize=(c.klt_window_px, c.klt_window_px), maxLevel=c.stereo_refine_levels,
+            criteria=self._klt["criteria"], flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )  # type: ignore[call-overload]  # fmt: skip
+        p1 = p1.reshape(-1, 2)
+        refined = pts[:, 0] - p1[:, 0]
+        good = (st.reshape(-1) == 1) & (score >= c.stereo_min_ncc) & (np.abs(refined - guess) <= c.stereo_refine_max_px)
+        good &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1)
+        return p1.astype(np.float32), good
+
     def _new_keyframe(self, left: Image, right: Image, kept: npt.NDArray[np.float32], times: dict[str, float]) -> bool:
         """Make the current frame the keyframe from ``kept`` (N,2) features plus new ones; False if too few."""
         ts = time.perf_counter()
         new = self._detect(left, kept, self.config.max_features - len(kept))
+        self._n_detected = len(kept) + len(new)
         pts = np.vstack([kept.reshape(-1, 2), new]).astype(np.float32)
         times["detect"] += (time.perf_counter() - ts) * 1e3
         ts = time.perf_counter()
@@ -387,3 +519,15 @@ def run_vo(source: StereoSource, config: VoConfig | None = None) -> tuple[Trajec
         log.info("run_vo: %d of %d steps failed (%s)", n_bad, len(steps) - 1,
                  ", ".join(sorted({s.reason for s in steps[1:] if not s.ok})))  # fmt: skip
     return Trajectory(np.asarray(source.stamps, np.float64), poses), steps
+
+
+def _match_gain(left: Image, right: Image) -> Image:
+    """``right`` scaled and offset to the mean and standard deviation of ``left`` (H,W uint8 each).
+
+    KLT and SSD assume equal brightness; the two sensors of a stereo pair seldom deliver it (the
+    EuRoC V1_01 pair differs by ~16 grey levels). Statistics from every 4th pixel are enough.
+    """
+    ml, sl = cv2.meanStdDev(left[::4, ::4])
+    mr, sr = cv2.meanStdDev(right[::4, ::4])
+    gain = float(sl[0, 0]) / max(float(sr[0, 0]), 1e-6)
+    return np.asarray(cv2.convertScaleAbs(right, alpha=gain, beta=float(ml[0, 0]) - gain * float(mr[0, 0])), np.uint8)

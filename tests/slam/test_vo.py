@@ -121,16 +121,52 @@ def test_blank_images_fail_with_reason(scene: PlaneScene) -> None:
     assert vo.process(0.0, left, right).keyframe
     blank = np.full((H, W), 128, np.uint8)  # a blinded / textureless camera
     step = vo.process(0.1, blank, blank)
-    assert not step.ok and step.reason == "few_features" and step.cov is None
+    assert not step.ok and step.reason == "no_texture" and step.cov is None
     np.testing.assert_array_equal(step.T_prev_curr, np.eye(4))
-    # Still blind: no keyframe to measure from.
-    assert vo.process(0.2, blank, blank).reason == "few_features"
-    # Texture returns: the first frame re-initialises, the next one is measured again.
-    assert not vo.process(0.3, *scene.pair(_motion(1))).ok
+    # Still blind.
+    assert vo.process(0.2, blank, blank).reason == "no_texture"
+    # Texture returns: the first frame re-initialises (no keyframe to measure from), the next one is
+    # measured again.
+    assert vo.process(0.3, *scene.pair(_motion(1))).reason == "few_features"
     step = vo.process(0.4, *scene.pair(_motion(2)))
     assert step.ok
     T_gt = se3.inv(_motion(1)) @ _motion(2)
     assert np.linalg.norm(step.T_prev_curr[:3, 3] - T_gt[:3, 3]) < 0.005
+
+
+def test_glare_is_reported_as_glare(scene: PlaneScene) -> None:
+    """Sun in the lens: the exposure blows out most of the image, the rest keeps some texture."""
+    vo = StereoVO(CAMERA)
+    left, right = scene.pair(_motion(0))
+    assert vo.check_image(left) is None
+    assert vo.process(0.0, left, right).keyframe
+    gain = 2.2  # texture is 40..220: 2.2x puts everything above ~114 at 255, about 60% of the pixels
+    blown_l, blown_r = (np.asarray(np.clip(im.astype(np.float32) * gain, 0, 255), np.uint8) for im in scene.pair(_motion(1)))
+    assert 0.5 < np.mean(blown_l >= 250) < 0.8  # the scene still shows in the other 20-50%
+    step = vo.process(0.1, blown_l, blown_r)
+    assert not step.ok and step.reason == "glare" and step.cov is None
+    np.testing.assert_array_equal(step.T_prev_curr, np.eye(4))
+    # Washed out without clipping (a veil of stray light): bright and almost no contrast.
+    veil = np.asarray(235 + 0.05 * (left.astype(np.float32) - 128), np.uint8)
+    assert vo.process(0.2, veil, veil).reason == "glare"
+    # The exposure recovers: re-initialise, then measure again.
+    assert vo.process(0.3, *scene.pair(_motion(2))).reason == "few_features"
+    assert vo.process(0.4, *scene.pair(_motion(3))).ok
+
+
+def test_no_texture_is_reported_as_no_texture(scene: PlaneScene) -> None:
+    vo = StereoVO(CAMERA)
+    rng = np.random.default_rng(3)
+    assert vo.process(0.0, *scene.pair(_motion(0))).keyframe
+    # A smooth ramp has plenty of contrast (std ~74 grey levels) but no corners and little gradient;
+    # sensor noise of 3 grey levels on top must not pass for texture.
+    ramp = np.tile(np.linspace(0, 255, W, dtype=np.float32), (H, 1)) + rng.normal(0, 3, (H, W)).astype(np.float32)
+    ramp_img = np.asarray(np.clip(ramp, 0, 255), np.uint8)
+    step = vo.process(0.1, ramp_img, ramp_img)
+    assert not step.ok and step.reason == "no_texture"
+    # A dark, flat (lens cap) frame with noise.
+    dark = np.asarray(np.clip(20 + rng.normal(0, 3, (H, W)), 0, 255), np.uint8)
+    assert vo.process(0.2, dark, dark).reason == "no_texture"
 
 
 def test_covariance_matches_numerical_jacobian() -> None:
