@@ -98,9 +98,7 @@ class MonoVoConfig:
         if self.min_inliers < 5:
             raise ConfigError(f"MonoVoConfig.min_inliers: the five-point solver needs >= 5, got {self.min_inliers}")
         if self.min_tracked < self.min_inliers:
-            raise ConfigError(
-                f"MonoVoConfig.min_tracked: must be >= min_inliers ({self.min_inliers}), got {self.min_tracked}"
-            )
+            raise ConfigError(f"MonoVoConfig.min_tracked: must be >= min_inliers ({self.min_inliers}), got {self.min_tracked}")
         if self.klt_levels < 0 or self.klt_window_px % 2 == 0:
             raise ConfigError(f"MonoVoConfig.klt_window_px/klt_levels: need an odd window and levels >= 0, got "
                               f"{self.klt_window_px}/{self.klt_levels}")  # fmt: skip

@@ -195,6 +195,8 @@ class VoStep:
     cov: NDArrayF | None = None
     keyframe: bool = False
     timings_ms: dict[str, float] = field(default_factory=dict)
+    n_stereo: int = 0
+    """Stereo points triangulated when this frame was made a keyframe (0 when it was not tried)."""
 
 
 @dataclass
@@ -230,6 +232,7 @@ class StereoVO:
         self._pts_prev = np.zeros((0, 2), np.float32)  # (N,2) tracked features in the previous left image
         self._T_kf_prev = np.eye(4)
         self._n_detected = 0  # features at the last keyframe attempt (kept + new corners)
+        self._n_stereo = 0  # stereo points of this frame's keyframe attempt
 
     # --- public --------------------------------------------------------------------------------------
     def process(self, stamp: float, left: Image, right: Image) -> VoStep:
@@ -241,9 +244,12 @@ class StereoVO:
         prev_left, kf = self._prev_left, self._kf
         self._prev_left = left
 
+        self._n_stereo = 0
+
         def finish(step: VoStep) -> VoStep:
             times["total"] = (time.perf_counter() - t0) * 1e3
             step.timings_ms = times
+            step.n_stereo = self._n_stereo
             return step
 
         # 0. A blinded or textureless camera: report it, drop the keyframe, measure nothing.
@@ -428,6 +434,7 @@ class StereoVO:
         points, good = self._stereo(left, right, pts)
         times["stereo"] += (time.perf_counter() - ts) * 1e3
         self._T_kf_prev = np.eye(4)
+        self._n_stereo = int(good.sum())
         if int(good.sum()) < self.config.min_tracked:
             log.debug("keyframe: only %d stereo points (< min_tracked %d)", int(good.sum()), self.config.min_tracked)
             self._kf, self._pts_prev = None, np.zeros((0, 2), np.float32)

@@ -215,6 +215,9 @@ def test_euroc_rotation_agrees_with_gyro(data_dir: Path) -> None:
     assert steps[0].reason == "first_frame"
     assert all(s.ok for s in steps[1:]), [s.reason for s in steps]
     assert min(s.n_inliers for s in steps[1:]) >= 50
+    # The keyframe's stereo points: 220 of 267 corners with the NCC row search and gain compensation,
+    # 153 with KLT from zero disparity (the right sensor is ~16 grey levels darker).
+    assert steps[0].n_stereo >= 200, steps[0].n_stereo
     imu = src.imu()
     t0, t1 = float(src.stamps[0]), float(src.stamps[-1])
     # V1_01 opens with the MAV at rest, and the raw gyro carries a bias of about 0.08 rad/s (4.6 deg/s,
@@ -229,3 +232,8 @@ def test_euroc_rotation_agrees_with_gyro(data_dir: Path) -> None:
     assert err_deg < 0.5, f"VO vs gyro rotation over the snippet: {err_deg:.3f} deg"
     # The platform is at rest here, so the VO total rotation itself must be small too.
     assert np.degrees(float(se3.rot_angle(R_c0_c1_vo))) < 0.5
+    # Step by step (50 ms each): measured <= 0.011 deg apart; 0.1 deg allowed.
+    for k in range(1, len(steps)):
+        R_gyro = R_body_left.T @ integrate_gyro(imu.stamps, imu.gyro - bias, src.stamps[k - 1], src.stamps[k]) @ R_body_left
+        step_err_deg = np.degrees(float(se3.rot_angle(steps[k].T_prev_curr[:3, :3].T @ R_gyro)))
+        assert step_err_deg < 0.1, f"step {k}: VO vs gyro {step_err_deg:.3f} deg"
