@@ -25,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.signal import lfilter
 
+from eval.render_run import RenderConfig
 from eval.world import BlockConfig, PathPlan, World, build_world, plan_path, sample_times
 from slam import se3
 from slam.camera import CameraModel, Rig, RigCamera
@@ -41,7 +42,7 @@ Preset = Literal["open", "net", "net-multipath"]
 PRESETS: tuple[str, ...] = get_args(Preset)
 #: Random streams, spawned from SeedSequence(seed) in this order (never reorder: it changes every run).
 # New streams go at the end: SeedSequence children are fixed by index, so the others stay bit-identical.
-STREAMS = ("gnss_state", "gnss_error", "multipath", "vo_front", "vo_rear", "wheel", "tags")
+STREAMS = ("gnss_state", "gnss_error", "multipath", "vo_front", "vo_rear", "wheel", "tags", "render")
 SIM_FORMAT = "fieldgraph.sim/1"
 #: Internal GNSS receiver states; ``outage`` becomes missing rows or ``fix=none`` rows.
 GNSS_STATES = ("fixed", "float", "single", "outage")
@@ -260,6 +261,8 @@ class SimConfig:
     wheel: WheelConfig = field(default_factory=WheelConfig)
     blackout: BlackoutConfig = field(default_factory=BlackoutConfig)
     tags: TagSimConfig = field(default_factory=TagSimConfig)
+    render: RenderConfig | None = None
+    """Mesh-scene camera images (eval.render_run, docs/render.md); ``None``: no images rendered."""
 
     def __post_init__(self) -> None:
         for name in ("gt_rate_hz", "speed_mps", "turn_speed_mps", "turn_radius_m", "stereo_baseline_m"):
@@ -683,11 +686,27 @@ def simulate_run(run_dir: str | os.PathLike[str], seed: int = 0, preset: str = "
     wheel = simulate_wheel(sim.start_stamp_s + t_wheel, lin, ang, sim.wheel, rng["wheel"])
     report("odometry", 0.6)
 
-    # 4. summary and files
+    # 4. camera images of the mesh scene
+    render_doc: dict[str, Any] | None = None
+    if sim.render is not None:
+        from eval.render_run import render_run
+        from eval.scene import build_scene
+
+        scene_seed, frame_seed = (int(x) for x in rng["render"].integers(0, 2**63 - 1, 2))
+        scene = build_scene(world, sim.render.scene, scene_seed)
+        report("scene", 0.65)
+        rendered = render_run(out, world, scene, rig, gt, blackouts, sim.render, frame_seed,
+                              progress=lambda done, total: report("render", done / max(total, 1)))
+        render_doc = {"scene_seed": scene_seed, "frame_seed": frame_seed, **rendered.as_dict()}
+
+    # 5. summary and files
     summary = _summarize(preset, seed, gt, gnss, zones, len(outlier_idx), blackouts, sim, vo, wheel)
     _write(out, world, rig, gt, gnss, lla, vo, wheel, summary, blackouts, outlier_idx, jumps, preset, seed,
-           block, sim)
-    if sim.tags.render:
+           block, sim, render_doc)
+    if sim.tags.render and sim.render is not None and "cam_front" in sim.render.cameras:
+        # the mesh scene has the tags in it; tag-only frames would collide with the stereo stamps
+        logger.info("tags.render ignored: the mesh renderer writes cam_front frames (tags included)")
+    elif sim.tags.render:
         from eval.tag_stops import render_tag_frames
 
         cam = rig.cameras["cam_front"]
@@ -718,7 +737,8 @@ def _summarize(preset: str, seed: int, gt: Trajectory, gnss: GnssSim, zones: npt
 
 def _write(out: Path, world: World, rig: Rig, gt: Trajectory, gnss: GnssSim, lla: NDArrayF, vo: dict[str, VoSim],
            wheel: WheelSim, summary: SimSummary, blackouts: dict[str, tuple[float, float]], outlier_idx: NDArrayI,
-           jumps: NDArrayF, preset: str, seed: int, block: BlockConfig, sim: SimConfig) -> None:
+           jumps: NDArrayF, preset: str, seed: int, block: BlockConfig, sim: SimConfig,
+           render_doc: dict[str, Any] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     rig.save(out / "rig.yaml")
     world.write_tags_yaml(out / "tags.yaml")
@@ -754,4 +774,6 @@ def _write(out: Path, world: World, rig: Rig, gt: Trajectory, gnss: GnssSim, lla
                       "segments": [list(s) for s in v.segments]} for name, v in vo.items()},
         "wheel": {"scale_error": wheel.scale_error, "wz_bias_rad_s": wheel.wz_bias_rad_s},
     }
+    if render_doc is not None:
+        doc["render"] = render_doc
     atomic_write_text(out / "sim.json", json.dumps(doc, indent=1) + "\n")

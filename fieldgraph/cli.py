@@ -30,6 +30,12 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--preset", choices=["open", "net", "net-multipath"], default="net",
                    help="GNSS conditions: open sky, a hail net over part of the block, or the net with multipath")
     s.add_argument("--force", action="store_true", help="overwrite an existing run folder")
+    s.add_argument("--render", action="store_true",
+                   help="also render camera images of the mesh scene (stereo front/rear, RGB-D side; see docs/render.md)")
+    s.add_argument("--render-rate", type=float, default=10.0, metavar="HZ",
+                   help="frame rate of the rendered images, Hz (default 10: the odometry rate)")
+    s.add_argument("--crop", choices=["vineyard", "orchard"], default="vineyard",
+                   help="what grows in the rendered rows (default vineyard)")
 
     o = sub.add_parser("optimize", help="optimize a run folder or a .g2o pose graph")
     o.add_argument("input", type=Path, help="run folder (rig.yaml, gnss.csv, odometry/...) or a .g2o file")

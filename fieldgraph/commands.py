@@ -57,7 +57,32 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if not args.force:
             raise DatasetError(f"{run_dir}: exists and is not empty; pass --force to overwrite")
         shutil.rmtree(run_dir)
-    summary = simulate_run(run_dir, seed=args.seed, preset=args.preset)
+    sim = None
+    report = None
+    close = None
+    if args.render:
+        from eval.render_run import RenderConfig
+        from eval.scene import SceneConfig
+        from eval.simulate import SimConfig
+        from fieldgraph.progress import callback
+
+        if not args.render_rate > 0:
+            raise ConfigError(f"--render-rate: must be > 0 Hz, got {args.render_rate}")
+        sim = SimConfig(render=RenderConfig(rate_hz=args.render_rate, scene=SceneConfig(crop=args.crop)))
+        step, close = callback("render", 1000)
+        done = [0]
+
+        def report(name: str, fraction: float) -> None:
+            if name == "render":
+                n = int(round(1000 * fraction))
+                step(n - done[0])
+                done[0] = n
+
+    try:
+        summary = simulate_run(run_dir, seed=args.seed, preset=args.preset, sim=sim, progress=report)
+    finally:
+        if close is not None:
+            close()
     print(f"wrote {run_dir} ({args.preset}, seed {args.seed}): {_fmt_summary(summary)}")
     return 0
 
