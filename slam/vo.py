@@ -86,8 +86,9 @@ class VoConfig:
     """Scale and offset the right image to the left's mean and std before matching."""
     stereo_ncc_half_px: int = 5
     """NCC search: half side of the square patch (px); the patch is 2 * this + 1 wide."""
-    stereo_min_ncc: float = 0.8
-    """NCC search: best correlation must reach this (unitless, -1..1)."""
+    stereo_min_ncc: float = 0.6
+    """NCC search: best correlation must reach this (unitless, -1..1). 0.8 kept EuRoC's count (221)
+    but dropped the rendered vineyard's from 243 to 159 (foliage against the sky, sensor noise)."""
     stereo_refine_levels: int = 0
     """KLT pyramid levels for the refinement after the NCC search (count)."""
     stereo_refine_max_px: float = 1.5

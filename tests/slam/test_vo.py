@@ -215,7 +215,7 @@ def test_euroc_rotation_agrees_with_gyro(data_dir: Path) -> None:
     assert steps[0].reason == "first_frame"
     assert all(s.ok for s in steps[1:]), [s.reason for s in steps]
     assert min(s.n_inliers for s in steps[1:]) >= 50
-    # The keyframe's stereo points: 220 of 267 corners with the NCC row search and gain compensation,
+    # The keyframe's stereo points: 221 of 267 corners with the NCC row search and gain compensation,
     # 153 with KLT from zero disparity (the right sensor is ~16 grey levels darker).
     assert steps[0].n_stereo >= 200, steps[0].n_stereo
     imu = src.imu()
