@@ -698,6 +698,12 @@ def simulate_run(run_dir: str | os.PathLike[str], seed: int = 0, preset: str = "
         rendered = render_run(out, world, scene, rig, gt, blackouts, sim.render, frame_seed,
                               progress=lambda done, total: report("render", done / max(total, 1)))
         render_doc = {"scene_seed": scene_seed, "frame_seed": frame_seed, **rendered.as_dict()}
+        if sim.render.resolution_scale != 1.0:
+            # rig.yaml must describe the images as rendered (render_run scales the intrinsics)
+            from eval.render_run import scaled_camera
+
+            rig = Rig({k: replace(c, model=scaled_camera(c.model, sim.render.resolution_scale))
+                       for k, c in rig.cameras.items()}, rig.T_base_antenna, rig.datum)
 
     # 5. summary and files
     summary = _summarize(preset, seed, gt, gnss, zones, len(outlier_idx), blackouts, sim, vo, wheel)

@@ -48,6 +48,9 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--lag", type=float, default=None, help="fixed_lag window in seconds (default 10)")
     o.add_argument("--keyframe-dt", type=float, default=None, help="keyframe period in seconds (default 0.5)")
     o.add_argument("--config", type=Path, default=None, help="YAML config (see docs/config.md); flags override it")
+    o.add_argument("--vo", choices=["auto", "file", "images"], default=None,
+                   help="camera odometry: odometry/vo_*.tum (file), stereo VO on cameras/*/left|right (images), "
+                        "or the files when present else the images (auto, the default)")
     o.add_argument("--baselines", action="store_true", help="also run the EKF, GNSS-only and odometry-only baselines")
     o.add_argument("--no-rerun", action="store_true", help="do not write recording.rrd")
 
@@ -74,6 +77,9 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--presets", default="open,net,net-multipath", help="comma-separated presets to run")
     d.add_argument("--tags", choices=["none", "ungated", "gated"], default="gated",
                    help="how the fused graph uses tag sightings (default gated); the net preset reports all three")
+    d.add_argument("--vo", choices=["sim", "images"], default="sim",
+                   help="camera odometry: simulated (sim, the default block) or stereo VO on rendered images "
+                        "(images: a smaller block, rendered once and cached; see docs/cli.md)")
     return p
 
 

@@ -46,6 +46,8 @@ def _apply_flags(cfg: OptimizeConfig, args: argparse.Namespace) -> OptimizeConfi
         ))
     if args.no_rerun:
         cfg = replace(cfg, rerun=False)
+    if getattr(args, "vo", None):
+        cfg = replace(cfg, vo=args.vo)
     return cfg
 
 
@@ -160,7 +162,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     presets = [p.strip() for p in args.presets.split(",") if p.strip()]
     t0 = time.perf_counter()
-    summary = run_demo(args.out, presets, seed=args.seed, log=lambda s: print(s, file=sys.stderr), tags=args.tags)
+    summary = run_demo(args.out, presets, seed=args.seed, log=lambda s: print(s, file=sys.stderr), tags=args.tags,
+                       vo=args.vo)
     print(summary["table"])
     print(f"demo finished in {time.perf_counter() - t0:.1f} s; open {args.out / 'report.html'} "
           f"(rerun: rerun {args.out}/<preset>/recording.rrd)")

@@ -74,6 +74,19 @@ def format_table(reports: dict[str, dict[str, Any]], checks: dict[str, dict[str,
         for preset, r in reports.items():
             if "tags_gated" in r["variants"]:
                 lines.append(f"{preset:<15}" + "".join(f"{_ate(r, v):>17.4f}" for v in tag_variants))
+    vo_rows = [(p, r) for p, r in reports.items() if r.get("vo", {}).get("mode") == "images"]
+    if vo_rows:
+        lines.append("")
+        lines.append("stereo VO on the rendered images (drift: KITTI-style over 10-50 m of each segment)")
+        lines.append(f"{'preset':<15}{'camera':<11}{'frames':>8}{'failed':>8}{'fps':>8}{'drift %':>9}{'deg/m':>9}"
+                     f"{'bridged kf':>12}")
+        for p, r in vo_rows:
+            bridged = r["graph"].get("bridged_steps", 0)
+            for cam, c in r["vo"]["cameras"].items():
+                d = c.get("drift", {})
+                lines.append(f"{p:<15}{cam:<11}{c['n_frames']:>8}{c['n_steps_failed']:>8}{c['fps']:>8.1f}"
+                             f"{d.get('trans_pct', float('nan')):>9.2f}{d.get('rot_deg_per_m', float('nan')):>9.4f}"
+                             f"{bridged:>12}")
     lines.append("")
     lines.append("acceptance")
     for name, c in checks.items():
@@ -93,12 +106,29 @@ def _tag_error_data() -> dict[str, Any] | None:
     return {"cells": json.loads(sweep.read_text())["cells"], "model": load_default()}
 
 
+def images_setup() -> tuple[Any, Any]:
+    """Block and simulation of ``demo --vo images``: a smaller block (3 rows of 24 m, the net over the
+    second corridor), rendered at 5 Hz, 640x480, with a front-camera glare blackout of 8 s in the
+    open corridor and a 3 s rear one overlapping it (both blind for 3 s)."""
+    from eval.render_run import RenderConfig
+    from eval.simulate import BlackoutConfig, SimConfig, TagSimConfig
+    from eval.world import BlockConfig
+
+    block = BlockConfig(n_rows=3, row_length_m=24.0, net_rows=(1, 2), qr_rows=(0,))
+    sim = SimConfig(tags=TagSimConfig(stops=True, render=False),
+                    blackout=BlackoutConfig(front_s=8.0, rear_s=3.0, rear_offset_s=4.0, corridor=0),
+                    render=RenderConfig(rate_hz=5.0))
+    return block, sim
+
+
 def run_demo(out: Path, presets: Sequence[str], seed: int = 0, config: OptimizeConfig | None = None,
-             log: Callable[[str], None] = lambda s: None, tags: str = "gated") -> dict[str, Any]:
+             log: Callable[[str], None] = lambda s: None, tags: str = "gated", vo: str = "sim") -> dict[str, Any]:
     """Simulate, optimize, evaluate and report every preset into ``out``; returns the summary.
 
     The robot stops and servoes at the tags it passes; ``tags`` (none|ungated|gated) picks how the
     fused graph uses their sightings, and the ``net`` preset also gets the odometry + tags ablation.
+    ``vo="images"`` renders the camera images of a smaller block (:func:`images_setup`) and runs the
+    stereo VO on them instead of using the simulated odometry.
     """
     from dataclasses import replace
 
@@ -110,15 +140,22 @@ def run_demo(out: Path, presets: Sequence[str], seed: int = 0, config: OptimizeC
         from slam.errors import ConfigError
 
         raise ConfigError(f"--presets: unknown preset(s) {', '.join(bad)}; expected {', '.join(PRESETS)}")
-    cfg = replace(config or OptimizeConfig(), tags=tags)  # type: ignore[arg-type]
+    if vo not in ("sim", "images"):
+        from slam.errors import ConfigError
+
+        raise ConfigError(f"--vo: must be sim|images, got {vo!r}")
+    cfg = replace(config or OptimizeConfig(), tags=tags, vo="images" if vo == "images" else "file")  # type: ignore[arg-type]
+    block = None
     sim_cfg = SimConfig(tags=TagSimConfig(stops=True, render=True))
+    if vo == "images":
+        block, sim_cfg = images_setup()
     reports: dict[str, dict[str, Any]] = {}
     arts = []
     t_all = time.perf_counter()
     for preset in presets:
         t0 = time.perf_counter()
         run_dir = out / "runs" / preset
-        sim = simulate_run(run_dir, seed=seed, preset=preset, sim=sim_cfg)
+        sim = simulate_run(run_dir, seed=seed, preset=preset, block=block, sim=sim_cfg)
         t_sim = time.perf_counter() - t0
         smoothers = [s for s in DEMO_SMOOTHERS if s != "batch_gnc" or preset in GNC_PRESETS]
         pipe = RunPipeline(run_dir, replace(cfg, tag_ablation=preset == "net"), smoothers=smoothers, baselines=True)
@@ -130,7 +167,7 @@ def run_demo(out: Path, presets: Sequence[str], seed: int = 0, config: OptimizeC
         arts.append(pipe.artifacts(rep))
         log(f"{preset}: fused ATE {_ate(rep, 'fused_batch'):.4f} m ({time.perf_counter() - t0:.1f} s)")
     checks = acceptance(reports)
-    summary = {"seed": seed, "presets": list(presets), "acceptance": checks,
+    summary = {"seed": seed, "presets": list(presets), "vo": vo, "acceptance": checks,
                "total_time_s": time.perf_counter() - t_all, "reports": reports}
     write_json(out / "report.json", summary)
     if arts:

@@ -1,0 +1,164 @@
+"""Stereo VO on a rendered 60 m vineyard row, both directions (issue 4's drift acceptance).
+
+The synthetic block is one corridor between two 60 m rows (open sky); the robot drives up, turns in
+the headland and comes back. The front and rear cameras are rendered at 10 Hz (640x480) from the
+mesh scene and the stereo VO (``slam.vo``) runs on each. Drift is KITTI-style (``eval.metrics
+.kitti_drift``) over windows of 10-50 m inside each pass (up, back) and over both: per camera, and
+for the dual-camera estimate (both VO sources fused in the pose graph, no GNSS, no wheels). A second
+run blinds the front camera with sun glare for 20 % of the row (12 s of the up pass) and reports
+how much the dual estimate degrades.
+
+    python bench/vo_row.py [--seed 0] [--out /tmp/vo_row] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from eval import metrics  # noqa: E402
+from eval.render_run import RenderConfig  # noqa: E402
+from eval.simulate import BlackoutConfig, SimConfig, TagSimConfig, simulate_run  # noqa: E402
+from eval.world import BlockConfig  # noqa: E402
+from fieldgraph import image_vo  # noqa: E402
+from slam import se3  # noqa: E402
+from slam.build import GraphConfig, GraphInputs, build_graph  # noqa: E402
+from slam.datasets import RunFolder  # noqa: E402
+from slam.trajectory import Trajectory  # noqa: E402
+
+ROW_M = 60.0
+LENGTHS = (10.0, 20.0, 30.0, 40.0, 50.0)
+BLIND_FRACTION = 0.2
+
+
+def _setup(blind_front: bool) -> tuple[BlockConfig, SimConfig]:
+    block = BlockConfig(n_rows=2, row_length_m=ROW_M, net_rows=None, qr_rows=())
+    # Front camera blinded for 20 % of the row in the middle of the up pass (the pass starts after
+    # the first headland approach, about 2 s in at 1 m/s).
+    blackout = BlackoutConfig(front_s=BLIND_FRACTION * ROW_M if blind_front else 0.0, rear_s=0.0,
+                              front_start_s=0.5 * ROW_M - 0.5 * BLIND_FRACTION * ROW_M if blind_front else None)
+    sim = SimConfig(tags=TagSimConfig(stops=False, render=False), blackout=blackout,
+                    render=RenderConfig(rate_hz=10.0, cameras=("cam_front", "cam_rear")))
+    return block, sim
+
+
+def _passes(run_dir: Path, gt: Trajectory) -> list[tuple[str, float, float]]:
+    """(name, t0, t1) of the up and back passes: where the base heads along / against the row."""
+    world = json.loads((run_dir / "world.json").read_text())
+    T_wb = np.asarray(world["T_world_block"])
+    along = T_wb[:3, 0]
+    heading = np.einsum("nij,j->ni", gt.poses[:, :3, :3], np.array([1.0, 0.0, 0.0])) @ along
+    out = []
+    for name, sign in (("up", 1.0), ("back", -1.0)):
+        m = heading * sign > 0.999
+        idx = np.where(m)[0]
+        out.append((name, float(gt.stamps[idx[0]]), float(gt.stamps[idx[-1]])))
+    return out
+
+
+def _drift(est: Trajectory, gt: Trajectory, t0: float, t1: float) -> dict[str, float]:
+    m = (est.stamps >= t0) & (est.stamps <= t1)
+    e = est[m]
+    ref = gt.interpolate(e.stamps)
+    lengths = [L for L in LENGTHS if L < ref.distances()[-1]]
+    d = metrics.kitti_drift(ref, e, lengths, step_frames=1)
+    return {"trans_pct": d["trans_pct"], "rot_deg_per_m": d["rot_deg_per_m"], "n": d["n_segments"]}
+
+
+def _per_segment(odom: Any, gt: Trajectory, t0: float, t1: float) -> dict[str, float]:
+    """Drift of one VO source inside [t0, t1], segment by segment (weighted by window counts)."""
+    t = r = 0.0
+    n = 0
+    for tr in image_vo.base_trajectory(odom):
+        m = (tr.stamps >= t0) & (tr.stamps <= t1)
+        if m.sum() < 10:
+            continue
+        d = _drift(tr[m], gt, t0, t1)
+        if d["n"]:
+            t += d["trans_pct"] * d["n"]
+            r += d["rot_deg_per_m"] * d["n"]
+            n += d["n"]
+    return {"trans_pct": t / n if n else float("nan"), "rot_deg_per_m": r / n if n else float("nan"), "n": n}
+
+
+def _dual(odoms: list[Any], gt: Trajectory) -> tuple[Trajectory, Any]:
+    """Both VO sources fused in the graph (odometry only), anchored at the true first pose."""
+    inputs = GraphInputs(odometry=odoms)
+    cfg = GraphConfig(sources=("vo_front", "vo_rear", "motion", "prior"))
+    stamps0 = max(o.trajectory.stamps[0] for o in odoms)
+    pg, rep = build_graph(inputs, cfg, T_world_base0=gt.interpolate([stamps0]).poses[0])
+    # The builder's keyframes start at the earliest source; re-anchor at the true first keyframe pose.
+    traj = Trajectory(pg.stamps_array(), pg.poses(pg.initial))
+    T_fix = gt.interpolate(traj.stamps[:1]).poses[0] @ se3.inv(traj.poses[0])
+    return Trajectory(traj.stamps, np.einsum("ij,njk->nik", T_fix, traj.poses)), rep
+
+
+def run_case(out: Path, seed: int, blind_front: bool) -> dict[str, Any]:
+    block, sim = _setup(blind_front)
+    run_dir = out / ("blind_front" if blind_front else "clear")
+    t0 = time.perf_counter()
+    simulate_run(run_dir, seed=seed, preset="open", block=block, sim=sim)
+    t_render = time.perf_counter() - t0
+    run = RunFolder(run_dir)
+    gt = run.groundtruth()
+    t0 = time.perf_counter()
+    vos = image_vo.run_image_vo(run)
+    t_vo = time.perf_counter() - t0
+    odoms = [v.odometry(run.rig.cameras[v.camera].T_base_cam) for v in vos]
+    dual, rep = _dual(odoms, gt)
+    passes = _passes(run_dir, gt)
+    res: dict[str, Any] = {"render_s": t_render, "vo_s": t_vo, "cameras": {}, "dual": {},
+                           "bridged_steps": rep.bridged_steps}
+    for v, o in zip(vos, odoms):
+        s = v.summary()
+        res["cameras"][v.camera] = {
+            "fps": s["fps"], "failed": s["n_steps_failed"], "failures": s["failures_by_reason"],
+            **{name: _per_segment(o, gt, a, b) for name, a, b in passes},
+            "both": _per_segment(o, gt, passes[0][1], passes[1][2]),
+        }
+    res["dual"] = {name: _drift(dual, gt, a, b) for name, a, b in passes}
+    res["dual"]["both"] = _drift(dual, gt, passes[0][1], passes[1][2])
+    return res
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=Path("/tmp/fieldgraph_vo_row"))
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    clear = run_case(args.out, args.seed, blind_front=False)
+    blind = run_case(args.out, args.seed, blind_front=True)
+    print(f"Stereo VO on a rendered {ROW_M:.0f} m row, up and back, 640x480 at 10 Hz, seed {args.seed}")
+    print(f"render {clear['render_s']:.0f} s, VO {clear['vo_s']:.0f} s (2 cameras, 2 processes)\n")
+    print(f"{'estimate':<22}{'pass':<7}{'drift %':>9}{'deg/m':>9}{'target':>22}")
+    for cam, c in clear["cameras"].items():
+        for p in ("up", "back", "both"):
+            d = c[p]
+            print(f"{cam:<22}{p:<7}{d['trans_pct']:>9.3f}{d['rot_deg_per_m']:>9.4f}{'<= 1 %, <= 0.01 deg/m':>22}")
+    for p in ("up", "back", "both"):
+        d = clear["dual"][p]
+        print(f"{'dual (graph)':<22}{p:<7}{d['trans_pct']:>9.3f}{d['rot_deg_per_m']:>9.4f}{'<= 0.7 %':>22}")
+    for p in ("up", "back", "both"):
+        d = blind["dual"][p]
+        print(f"{'dual, front blinded':<22}{p:<7}{d['trans_pct']:>9.3f}{d['rot_deg_per_m']:>9.4f}")
+    deg = blind["dual"]["both"]["trans_pct"] / clear["dual"]["both"]["trans_pct"] - 1.0
+    print(f"\nfront camera blinded for {BLIND_FRACTION:.0%} of the row ({blind['cameras']['cam_front']['failed']} "
+          f"failed steps: {blind['cameras']['cam_front']['failures']}): dual drift {deg:+.1%} (target <= +20 %)")
+    speeds = ", ".join(f"{k} {c['fps']:.1f} fps" for k, c in clear["cameras"].items())
+    print(f"VO speed: {speeds}")
+    if args.json:
+        args.json.write_text(json.dumps({"clear": clear, "blind_front": blind, "degradation": deg}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
