@@ -53,6 +53,12 @@ _TAG_SS = 4
 #: Albedo of a tag plate seen from behind, and of the hail net's threads.
 _PLATE_BACK_ALBEDO = 0.6
 _NET_ALBEDO = (0.04, 0.04, 0.045)
+#: Output channels of a gray render as weights on RGB (3,C): Rec. 601 luminance; with auto exposure a
+#: second column, the channel mean (the RGB mean the exposure is set from).
+_GRAY_W = np.array([[0.299], [0.587], [0.114]], np.float32)
+_GRAY_MEAN_W = np.array([[0.299, 1.0 / 3.0], [0.587, 1.0 / 3.0], [0.114, 1.0 / 3.0]], np.float32)
+#: Rays whose hit lies this far below the net's lowest vertex are not cast against the net (m).
+_NET_Z_MARGIN = 0.05
 
 
 @dataclass(frozen=True)
@@ -143,6 +149,32 @@ def _pixel_dirs(width: int, height: int, fx: float, fy: float, cx: float, cy: fl
     return d.astype(np.float32)
 
 
+@functools.lru_cache(maxsize=8)
+def _vignette_cached(height: int, width: int, strength: float) -> NDArrayF32:
+    """(H,W) vignetting factor (``eval.tag_render._vignette``), read-only, per image size."""
+    v = _vignette(height, width, strength)
+    v.setflags(write=False)
+    return v
+
+
+@dataclass(frozen=True, eq=False)
+class _Looks:
+    """Scene colours in the output channels of a render (RGB, or luminance for gray)."""
+
+    dark: NDArrayF32
+    """(M,C) material albedo at texture value 0."""
+    diff: NDArrayF32
+    """(M,C) light minus dark albedo."""
+    hor: NDArrayF32
+    """(C,) sky at the horizon."""
+    zen: NDArrayF32
+    """(C,) sky at the zenith."""
+    net: NDArrayF32
+    """(C,) radiance of the net's threads."""
+    wsum: NDArrayF32
+    """(C,) a gray albedo (tag cells) in the channels: the sum of each channel's RGB weights."""
+
+
 @functools.cache
 def _dir_norms(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> NDArrayF32:
     """(H*W,) length of each pixel's ray direction (z = 1): distance = depth * norm."""
@@ -199,8 +231,12 @@ class Renderer:
                 for k in range(self._n_levels):
                     self._tex_offset[m, k] = 0  # the flat block fits every level's indices
         self._atlas = np.concatenate(chunks)
+        self._tex_offset_flat = self._tex_offset.ravel()
+        self._looks_cache: dict[bytes | None, _Looks] = {}
+        self._net_zmin = float(scene.net_vertices[:, 2].min()) if len(scene.net_triangles) else 0.0
         # the net's shade as a raster mask (0.1 m cells) over the nets' bounding box
         self._net_mask: npt.NDArray[np.bool_] | None = None
+        self._net_mask_pad: npt.NDArray[np.bool_] | None = None
         self._net_grid = (0.0, 0.0, 0.1)
         if scene.net_polygons and cfg.net_shade > 0:
             allp = np.concatenate(scene.net_polygons)
@@ -215,6 +251,8 @@ class Renderer:
             for poly in scene.net_polygons:
                 mask |= points_in_polygon(pts, poly)
             self._net_mask = mask.reshape(X.shape)
+            self._net_mask_pad = np.pad(self._net_mask, 1).ravel()  # a False rim: outside the grid
+            self._net_mask_shape = (self._net_mask.shape[0] + 2, self._net_mask.shape[1] + 2)
             self._net_grid = (float(x0), float(y0), cell)
 
     # --- ray casting ---------------------------------------------------------------------------------
@@ -247,6 +285,10 @@ class Renderer:
         the default). ``glare``: the camera is blinded by the sun (see :func:`apply_glare`).
         ``motion_T_world_cam`` (M,4,4): poses over the exposure; the image is the mean of the M
         renders (motion blur) and depth and ids come from pose ``M // 2``.
+
+        A gray image is shaded in one channel (every colour of the scene replaced by its Rec. 601
+        luminance; shading is linear in them, so this is the luminance of the RGB render up to float
+        rounding), with a second, channel-mean column only for ``auto_exposure`` (whose mean is over RGB).
         """
         if np.any(camera.distortion != 0.0):
             raise ConfigError("render: renders rectified images; pass a camera model with zero distortion")
@@ -256,83 +298,136 @@ class Renderer:
             np.asarray(motion_T_world_cam, dtype=np.float64).reshape(-1, 4, 4))
         mid = len(poses) // 2
         h, w = camera.height, camera.width
-        radiance = np.zeros((h * w, 3), np.float32)
+        weights = (_GRAY_MEAN_W if auto_exposure else _GRAY_W) if gray else None
+        radiance: NDArrayF32 | None = None
         depth = mat = obj = None
         for k, T in enumerate(poses):
             hits = self.cast(camera, T)
-            rad, m, o = self._shade(camera, hits)
-            radiance += rad
+            rad, m, o = self._shade(camera, hits, weights)
+            if radiance is None:
+                radiance = rad
+            else:
+                radiance += rad
             if k == mid:
-                depth = np.where(np.isfinite(hits.t), hits.t, 0.0).astype(np.float32).reshape(h, w)
+                depth = np.where(np.isfinite(hits.t), hits.t, np.float32(0.0)).reshape(h, w)
                 mat, obj = m.reshape(h, w), o.reshape(h, w)
+        assert radiance is not None and depth is not None and mat is not None and obj is not None
         if len(poses) > 1:
             radiance *= np.float32(1.0 / len(poses))
-        assert depth is not None and mat is not None and obj is not None
-        img = radiance.reshape(h, w, 3)
         gain = self.lighting.exposure if exposure is None else float(exposure)
         if auto_exposure:
-            mean = float(img.mean())
+            mean = float(radiance[:, -1].mean()) if gray else float(radiance.mean())
             gain = float(np.clip(0.25 / max(mean, 1e-6), gain / 8.0, gain * 8.0))
-        img *= (_vignette(h, w, self.sensor.vignetting) * np.float32(gain))[:, :, None]
+        c = 1 if gray else 3
+        img = radiance.reshape(h, w, -1)[:, :, :c] if gray else radiance.reshape(h, w, 3)
+        if gray and auto_exposure:
+            img = np.ascontiguousarray(img)
+        img *= (_vignette_cached(h, w, float(self.sensor.vignetting)) * np.float32(gain))[:, :, None]
         if glare:
             img = apply_glare(img, camera, np.asarray(T_world_cam, dtype=np.float64), self.lighting)
-        if gray:
-            img = np.ascontiguousarray(img @ np.array([0.299, 0.587, 0.114], np.float32))[:, :, None]
-        flat = np.ascontiguousarray(img.reshape(h, -1))
+        flat = img.reshape(h, -1)
         if noise:
             assert rng is not None
             _add_noise(flat, 1.0 / 255.0, self.sensor.full_well_e, rng)
         out = _encode(flat, self.sensor.gamma).reshape(h, w, -1)
         return View(out[:, :, 0] if gray else out, depth, mat, obj)
 
-    def _shade(self, camera: CameraModel, hits: _Hits) -> tuple[NDArrayF32, NDArrayU8, npt.NDArray[np.int32]]:
-        """Linear radiance (N,3), material (N,) and object ids (N,) of cast rays.
+    def _looks(self, weights: NDArrayF32 | None) -> _Looks:
+        """Material and light colours in the channels of ``weights`` ((3,C): RGB -> channel; None: RGB)."""
+        key = None if weights is None else weights.tobytes()
+        got = self._looks_cache.get(key)
+        if got is None:
+            W = np.eye(3, dtype=np.float32) if weights is None else weights.astype(np.float32)
+            light = self.lighting
+            net_rgb = np.asarray(_NET_ALBEDO, np.float32) * np.float32(light.ambient + 0.5 * light.sun_irradiance)
+            dark = (self._dark @ W).astype(np.float32)
+            got = _Looks(dark, (self._light @ W - dark).astype(np.float32),
+                         (np.asarray(light.sky_horizon_rgb, np.float32) @ W).astype(np.float32),
+                         (np.asarray(light.sky_zenith_rgb, np.float32) @ W).astype(np.float32),
+                         (net_rgb @ W).astype(np.float32), W.sum(axis=0).astype(np.float32))
+            self._looks_cache[key] = got
+        return got
 
-        Every step runs over all N rays at once (sky rays on a dummy triangle, overwritten at the end):
-        cheaper than gathering the hit subset for each of a dozen passes.
+    def _shade(self, camera: CameraModel, hits: _Hits, weights: NDArrayF32 | None = None
+               ) -> tuple[NDArrayF32, NDArrayU8, npt.NDArray[np.int32]]:
+        """Linear radiance (N,C), material (N,) and object ids (N,) of cast rays.
+
+        ``weights`` (3,C): the output channels as linear combinations of RGB (None: RGB itself, C = 3;
+        :data:`_GRAY_W`: luminance). Surface work runs on the hit rays only, sky work on the others.
         """
         sc = self.scene
         light = self.lighting
+        lk = self._looks(weights)
+        n_ch = lk.dark.shape[1]
+        n = len(hits.t)
         valid = np.isfinite(hits.t)
-        prim = np.where(valid, hits.prim, 0)
-        mat = np.where(valid, sc.tri_material[prim], 0).astype(np.uint8)
-        obj = np.where(valid, sc.tri_object[prim], -1).astype(np.int32)
-        t = np.where(valid, hits.t, 0.0).astype(np.float32)
-        d = hits.dirs
-        p = hits.origin + t[:, None] * d
-        nrm = hits.normal
+        vi = np.flatnonzero(valid)
+        prim = np.take(hits.prim, vi)
+        mat_v = np.take(sc.tri_material, prim)
+        obj_v = np.take(sc.tri_object, prim).astype(np.int32, copy=False)
+        mat = np.zeros(n, np.uint8)
+        mat[vi] = mat_v
+        obj = np.full(n, -1, np.int32)
+        obj[vi] = obj_v
+        out = np.empty((n, n_ch), np.float32)
         d_norm = _dir_norms(camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy)
-        cos_signed = np.einsum("ij,ij->i", nrm, d) / d_norm
-        # two-sided surfaces: the normal facing the camera
-        nrm = nrm * np.where(cos_signed > 0, np.float32(-1.0), np.float32(1.0))[:, None]
-        footprint = t * d_norm / np.float32(camera.fx) / np.maximum(np.abs(cos_signed), np.float32(0.25))
+        if len(vi):
+            t = np.take(hits.t, vi)
+            d = np.take(hits.dirs, vi, axis=0)
+            p = d * t[:, None]
+            p += hits.origin
+            nrm = np.take(hits.normal, vi, axis=0)
+            dn = np.take(d_norm, vi)
+            cos_signed = np.einsum("ij,ij->i", nrm, d)
+            cos_signed /= dn
+            # two-sided surfaces: the normal facing the camera
+            nrm *= np.where(cos_signed > 0, np.float32(-1.0), np.float32(1.0))[:, None]
+            footprint = t * dn
+            footprint /= np.float32(camera.fx)
+            np.abs(cos_signed, out=cos_signed)
+            footprint /= np.maximum(cos_signed, np.float32(0.25), out=cos_signed)
 
-        value = self._texture(mat, p, nrm, footprint)
-        albedo = self._dark[mat] + (self._light[mat] - self._dark[mat]) * value[:, None]
-        tint = self._tint[mat]
-        albedo *= (1.0 + tint * (2.0 * _hash01(prim) - 1.0))[:, None]
-        tag_pix = np.flatnonzero(mat == MAT["tag"])
-        if len(tag_pix):
-            albedo[tag_pix] = self._tag_albedo(camera, hits, tag_pix, obj[tag_pix])[:, None]
+            value = self._texture(mat_v, p, nrm, footprint)
+            albedo = np.take(lk.diff, mat_v, axis=0)
+            albedo *= value[:, None]
+            albedo += np.take(lk.dark, mat_v, axis=0)
+            tint = np.take(self._tint, mat_v)
+            tinted = np.flatnonzero(tint)
+            if len(tinted):
+                f = _hash01(np.take(prim, tinted))
+                f *= np.float32(2.0)
+                f -= np.float32(1.0)
+                f *= np.take(tint, tinted)
+                f += np.float32(1.0)
+                albedo[tinted] *= f[:, None]
+            tag_loc = np.flatnonzero(mat_v == MAT["tag"])
+            if len(tag_loc):
+                tag_pix = np.take(vi, tag_loc)
+                albedo[tag_loc] = (self._tag_albedo(camera, hits, tag_pix, np.take(obj_v, tag_loc))[:, None]
+                                   * lk.wsum)
 
-        ndl = nrm @ light.sun_dir_world.astype(np.float32)
-        direct = np.maximum(ndl, 0.0)
-        # light through a translucent leaf from behind
-        direct += np.where(mat == MAT["leaf"], np.float32(0.35), np.float32(0.0)) * np.maximum(-ndl, 0.0)
-        if self._net_mask is not None:
-            direct *= self._net_sun(p)
-        out = albedo * (np.float32(light.ambient) + np.float32(light.sun_irradiance) * direct)[:, None]
+            ndl = nrm @ light.sun_dir_world.astype(np.float32)
+            direct = np.maximum(ndl, np.float32(0.0))
+            # light through a translucent leaf from behind
+            leaf = np.flatnonzero(mat_v == MAT["leaf"])
+            if len(leaf):
+                direct[leaf] += np.float32(0.35) * np.maximum(-np.take(ndl, leaf), np.float32(0.0))
+            if self._net_mask is not None:
+                direct *= self._net_sun(p)
+            direct *= np.float32(light.sun_irradiance)
+            direct += np.float32(light.ambient)
+            albedo *= direct[:, None]
+            out[vi] = albedo
 
         sky = np.flatnonzero(~valid)
         if len(sky):
-            el = d[sky, 2] / d_norm[sky]
-            s_ = np.sqrt(np.clip(el, 0.0, 1.0))[:, None]
-            hor = np.asarray(light.sky_horizon_rgb, np.float32)
-            zen = np.asarray(light.sky_zenith_rgb, np.float32)
-            out[sky] = (hor + (zen - hor) * s_) * np.where(el < 0, np.float32(0.5), np.float32(1.0))[:, None]
+            el = np.take(hits.dirs[:, 2], sky)
+            el /= np.take(d_norm, sky)
+            s_ = np.sqrt(np.clip(el, np.float32(0.0), np.float32(1.0)))[:, None]
+            out[sky] = (lk.hor + (lk.zen - lk.hor) * s_) * np.where(el < 0, np.float32(0.5), np.float32(1.0))[:, None]
         if self._net is not None:
-            self._net_layer(hits, out)
-        return out.astype(np.float32), mat, obj
+            self._net_layer(hits, out, lk.net)
+        return out, mat, obj
 
     def _texture(self, mat: NDArrayU8, p: NDArrayF32, nrm: NDArrayF32, footprint: NDArrayF32) -> NDArrayF32:
         """Texture value in [0, 1] per ray: its material's texture at the hit point ``p`` (N,3) projected
@@ -342,30 +437,52 @@ class Renderer:
         z_dom = ~x_dom & (ax[:, 2] >= ax[:, 1])
         a = np.where(x_dom, p[:, 1], p[:, 0])
         b = np.where(z_dom, p[:, 1], p[:, 2])
-        inv_tile = self._inv_tile[mat]
+        inv_tile = np.take(self._inv_tile, mat)
+        mat_off = mat.astype(np.int64) * self._n_levels
         out = np.zeros(len(p), np.float32)
         n0 = self._tex_n
+        top = self._n_levels - 1
         for scale, weight, off in ((1.0, 1.0 - _LAYER2_WEIGHT, 0.0), (_LAYER2_SCALE, _LAYER2_WEIGHT, 0.37)):
             f = inv_tile / np.float32(scale)  # tiles per metre
             # texels of level 0 per pixel footprint -> level (each level halves the resolution)
-            ratio = np.maximum(footprint * f * np.float32(n0), np.float32(1.0))
-            lvl = np.minimum(np.frexp(ratio)[1] - 1, self._n_levels - 1)
-            n = (n0 >> lvl).astype(np.int64)
-            i = np.floor((b * f + np.float32(off * 1.7)) * n).astype(np.int64) & (n - 1)
-            j = np.floor((a * f + np.float32(off)) * n).astype(np.int64) & (n - 1)
-            out += np.float32(weight) * self._atlas[self._tex_offset[mat, lvl] + i * n + j]
+            ratio = footprint * f
+            ratio *= np.float32(n0)
+            np.maximum(ratio, np.float32(1.0), out=ratio)
+            lvl = np.frexp(ratio)[1]
+            lvl -= 1
+            np.minimum(lvl, top, out=lvl)
+            nn = np.right_shift(n0, lvl).astype(np.int64)
+            nf = nn.astype(np.float64)
+            m1 = nn - 1
+            x = b * f
+            x += np.float32(off * 1.7)
+            i = np.floor(x * nf).astype(np.int64)
+            i &= m1
+            x = a * f
+            x += np.float32(off)
+            j = np.floor(x * nf).astype(np.int64)
+            j &= m1
+            i *= nn
+            i += j
+            i += np.take(self._tex_offset_flat, mat_off + lvl)
+            tex = np.take(self._atlas, i)
+            tex *= np.float32(weight)
+            out += tex
         return out
 
     def _net_sun(self, p: NDArrayF32) -> NDArrayF32:
         """Factor on the direct sunlight at world points ``p`` (N,3): ``1 - net_shade`` under the net."""
-        assert self._net_mask is not None
+        assert self._net_mask_pad is not None
         x0, y0, cell = self._net_grid
-        ix = np.floor((p[:, 0] - x0) / cell).astype(np.int64)
-        iy = np.floor((p[:, 1] - y0) / cell).astype(np.int64)
-        h, w = self._net_mask.shape
-        inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-        under = np.zeros(len(p), bool)
-        under[inside] = self._net_mask[iy[inside], ix[inside]]
+        h, w = self._net_mask_shape
+        # indices clipped into the False rim of the padded mask: outside the grid is not under the net
+        ix = np.clip(np.floor((p[:, 0] - x0) / cell), -1, w - 2).astype(np.int64)
+        iy = np.clip(np.floor((p[:, 1] - y0) / cell), -1, h - 2).astype(np.int64)
+        iy += 1
+        iy *= w
+        iy += ix
+        iy += 1
+        under = np.take(self._net_mask_pad, iy)
         return np.where(under, np.float32(1.0 - self.scene.config.net_shade), np.float32(1.0))
 
     def _tag_albedo(self, camera: CameraModel, hits: _Hits, pix: npt.NDArray[np.int64],
@@ -409,31 +526,40 @@ class Renderer:
         B = hits.dirs[k].astype(np.float64)
         return np.asarray(np.linalg.solve(A, B).T)
 
-    def _net_layer(self, hits: _Hits, out: NDArrayF32) -> None:
-        """Blend the hail net (coverage, seams) over rays that pass through it before their hit."""
-        up = np.flatnonzero(hits.dirs[:, 2] > 0)  # the camera is below the net: only rays going up reach it
+    def _net_layer(self, hits: _Hits, out: NDArrayF32, net_col: NDArrayF32) -> None:
+        """Blend the hail net (coverage, seams) over rays that pass through it before their hit.
+
+        Only candidate rays are cast against the net: rays going up (the camera is below the net) that
+        hit nothing or whose hit lies at or above the net's lowest vertex (a ray is at its highest at
+        its hit); the others cannot meet the net before their hit.
+        """
+        dz = hits.dirs[:, 2]
+        up = np.flatnonzero(dz > 0)
         if not len(up):
             return
-        ans = self._cast(self._net, hits.origin, np.ascontiguousarray(hits.dirs[up]))
-        t_up = ans["t_hit"].numpy()
-        hit = np.isfinite(t_up) & (t_up < hits.t[up])
-        sel = up[hit]
-        t_net = np.full(len(hits.t), np.inf, np.float32)
-        t_net[sel] = t_up[hit]
+        t_up = np.take(hits.t, up)
+        z_hit = t_up * np.take(dz, up)
+        z_hit += hits.origin[2]
+        cand = up[~(z_hit < np.float32(self._net_zmin - _NET_Z_MARGIN))]  # inf (sky) and NaN stay in
+        if not len(cand):
+            return
+        ans = self._cast(self._net, hits.origin, np.take(hits.dirs, cand, axis=0))
+        t_c = ans["t_hit"].numpy()
+        hit = np.isfinite(t_c) & (t_c < np.take(hits.t, cand))
+        sel = cand[hit]
         if not len(sel):
             return
-        p = hits.origin + t_net[sel, None] * hits.dirs[sel]
+        p = hits.origin + t_c[hit, None] * np.take(hits.dirs, sel, axis=0)
         u_block = p @ self._R_block_world[0]
         seam = np.abs(np.mod(u_block, 3.0) - 1.5) > 1.5 - 0.04
         alpha = np.where(seam, 0.75, self.scene.config.net_coverage).astype(np.float32)[:, None]
-        light = self.lighting
-        net_rgb = np.asarray(_NET_ALBEDO, np.float32) * np.float32(light.ambient + 0.5 * light.sun_irradiance)
-        out[sel] = (1.0 - alpha) * out[sel] + alpha * net_rgb
+        out[sel] = (1.0 - alpha) * out[sel] + alpha * net_col
 
 
 def apply_glare(img: NDArrayF32, camera: CameraModel, T_world_cam: NDArrayF, lighting: Lighting) -> NDArrayF32:
     """A camera blinded by a low sun: scene contrast crushed under a huge bloom, veiling flare and
-    streaks that saturate most of the frame (linear (H,W,3) image after exposure, returned anew).
+    streaks that saturate most of the frame (linear (H,W,3) image after exposure, or (H,W,1) luminance,
+    returned anew).
 
     The glare centre is the sun's projection when it is in front of the camera, else a point above
     the image centre (the blackout of the simulation says the camera faces the sun, wherever the
@@ -454,6 +580,8 @@ def apply_glare(img: NDArrayF32, camera: CameraModel, T_world_cam: NDArrayF, lig
     streaks = 0.8 * np.abs(np.cos(3.0 * theta)) ** 30 * np.exp(-r / 0.9)
     g = (bloom + streaks).astype(np.float32)[:, :, None]
     warm = np.array([1.0, 0.95, 0.85], np.float32)
+    if img.shape[2] == 1:  # a gray render: the luminance of the glare's colour
+        warm = np.array([warm @ _GRAY_W[:, 0]], np.float32)
     return np.asarray(0.25 * img + g * warm, dtype=np.float32)
 
 
