@@ -41,10 +41,8 @@ BLIND_FRACTION = 0.2
 
 def _setup(blind_front: bool) -> tuple[BlockConfig, SimConfig]:
     block = BlockConfig(n_rows=2, row_length_m=ROW_M, net_rows=None, qr_rows=())
-    # Front camera blinded for 20 % of the row in the middle of the up pass (the pass starts after
-    # the first headland approach, about 2 s in at 1 m/s).
-    blackout = BlackoutConfig(front_s=BLIND_FRACTION * ROW_M if blind_front else 0.0, rear_s=0.0,
-                              front_start_s=0.5 * ROW_M - 0.5 * BLIND_FRACTION * ROW_M if blind_front else None)
+    # Front camera blinded for 20 % of the row (12 s at 1 m/s), centred in the up pass.
+    blackout = BlackoutConfig(front_s=BLIND_FRACTION * ROW_M if blind_front else 0.0, rear_s=0.0, corridor=0)
     sim = SimConfig(tags=TagSimConfig(stops=False, render=False), blackout=blackout,
                     render=RenderConfig(rate_hz=10.0, cameras=("cam_front", "cam_rear")))
     return block, sim

@@ -154,6 +154,12 @@ class SceneConfig:
     """Grid step of the terrain mesh along the rows, metres (across: a tenth of the row spacing)."""
     gravel_half_width_m: float = 0.75
     """Half width of the gravel lane along each corridor centre line, metres."""
+    surround_m: float = 30.0
+    """Grass beyond the headlands and side margins, metres (coarse 2 m grid), so a camera looking
+    out of the block in a headland turn sees textured ground rather than the void; 0: none."""
+    hedge_height_m: float = 3.0
+    """Height of the hedge that closes the surround on all four sides, metres (0: none): the horizon
+    has texture too."""
     net_step_m: float = 2.0
     """Grid step of the hail-net mesh, metres."""
     net_coverage: float = 0.25
@@ -184,6 +190,8 @@ class SceneConfig:
             lo, hi = getattr(c, name)
             if not 0 < lo <= hi:
                 raise ConfigError(f"scene.{self.crop}: {name} must be a range 0 < lo <= hi metres, got {(lo, hi)}")
+        if self.surround_m < 0 or self.hedge_height_m < 0:
+            raise ConfigError("scene: surround_m and hedge_height_m must be >= 0 metres")
         if not (self.ground_step_m > 0 and self.net_step_m > 0 and self.gravel_half_width_m >= 0):
             raise ConfigError("scene: ground_step_m and net_step_m must be > 0, gravel_half_width_m >= 0")
         if not (0 <= self.net_coverage <= 1 and 0 <= self.net_shade <= 1):
@@ -565,8 +573,15 @@ def build_scene(world: World, config: SceneConfig | None = None, seed: int = 0) 
         return np.column_stack([xy, world.terrain.height(xy) + h])
 
     # 1. ground: a heightfield grid in the block frame, gravel in the lanes
-    u = _grid(-bc.headland_m, L + bc.headland_m, cfg.ground_step_m)
-    v = _grid(-bc.side_margin_m, (bc.n_rows - 1) * S + bc.side_margin_m, S / 10.0)
+    u0, u1 = -bc.headland_m, L + bc.headland_m
+    v0, v1 = -bc.side_margin_m, (bc.n_rows - 1) * S + bc.side_margin_m
+    u = _grid(u0, u1, cfg.ground_step_m)
+    v = _grid(v0, v1, S / 10.0)
+    if cfg.surround_m > 0:
+        # coarse grass beyond the block, so the fine grid is only where the robot drives
+        R = cfg.surround_m
+        u = np.concatenate([_grid(u0 - R, u0, 2.0)[:-1], u, _grid(u1, u1 + R, 2.0)[1:]])
+        v = np.concatenate([_grid(v0 - R, v0, 2.0)[:-1], v, _grid(v1, v1 + R, 2.0)[1:]])
     U, V = np.meshgrid(u, v, indexing="ij")
     gverts = lift(np.column_stack([U.ravel(), V.ravel()]))
     nu, nv = len(u), len(v)
@@ -582,6 +597,24 @@ def build_scene(world: World, config: SceneConfig | None = None, seed: int = 0) 
     for mat, sel in (("gravel", lane), ("grass", ~lane)):
         q = quads[sel]
         mesh.add(gverts, np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]]), mat, ground_id[0])
+
+    if cfg.surround_m > 0 and cfg.hedge_height_m > 0:
+        # the hedge: four vertical walls of foliage on the surround's edge, facing inwards
+        R = cfg.surround_m
+        corners = np.array([[u0 - R, v0 - R], [u1 + R, v0 - R], [u1 + R, v1 + R], [u0 - R, v1 + R]])
+        hv, ht = [], []
+        for k in range(4):
+            a2, b2 = corners[k], corners[(k + 1) % 4]
+            seg = np.linspace(a2, b2, 9)  # 8 panels per side follow the terrain
+            low = lift(seg, -0.3)
+            high = lift(seg, cfg.hedge_height_m)
+            base = sum(len(x) for x in hv)
+            hv.append(np.concatenate([low, high]))
+            n9 = len(seg)
+            for m in range(n9 - 1):
+                ht.append([base + m, base + m + 1, base + n9 + m + 1])
+                ht.append([base + m, base + n9 + m + 1, base + n9 + m])
+        mesh.add(np.concatenate(hv), np.asarray(ht), "leaf", ground_id[0])
 
     # 2. posts (octagonal, a face toward +-along and +-across: tag plates sit PLATE_GAP_M in front)
     n_post = len(world.posts)

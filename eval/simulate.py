@@ -601,6 +601,8 @@ def block_for_preset(block: BlockConfig, preset: str) -> BlockConfig:
 def _blackouts(plan: PathPlan, sim: SimConfig, world: World) -> dict[str, tuple[float, float]]:
     """Blackout intervals in seconds from the path start (absent: none)."""
     b = sim.blackout
+    if b.front_s <= 0 and b.rear_s <= 0:
+        return {}
     if b.front_start_s is not None:
         start = b.front_start_s
     else:

@@ -108,16 +108,21 @@ def _tag_error_data() -> dict[str, Any] | None:
 
 def images_setup() -> tuple[Any, Any]:
     """Block and simulation of ``demo --vo images``: a smaller block (3 rows of 24 m, the net over the
-    second corridor), rendered at 5 Hz, 640x480, with a front-camera glare blackout of 8 s in the
-    open corridor and a 3 s rear one overlapping it (both blind for 3 s)."""
+    second corridor), the stereo cameras rendered at 5 Hz, 640x480, with a front-camera glare
+    blackout of 8 s in the open corridor and a 3 s rear one overlapping it (both blind for 3 s).
+    Renders are cached under ``$XDG_CACHE_HOME/fieldgraph/render`` (default ``~/.cache/...``)."""
     from eval.render_run import RenderConfig
     from eval.simulate import BlackoutConfig, SimConfig, TagSimConfig
     from eval.world import BlockConfig
 
+    import os
+
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "fieldgraph" / "render"
     block = BlockConfig(n_rows=3, row_length_m=24.0, net_rows=(1, 2), qr_rows=(0,))
+    # The stereo cameras only: the side RGB-D camera serves mapping, not localization.
     sim = SimConfig(tags=TagSimConfig(stops=True, render=False),
                     blackout=BlackoutConfig(front_s=8.0, rear_s=3.0, rear_offset_s=4.0, corridor=0),
-                    render=RenderConfig(rate_hz=5.0))
+                    render=RenderConfig(rate_hz=5.0, cameras=("cam_front", "cam_rear"), cache_dir=str(cache)))
     return block, sim
 
 
