@@ -111,11 +111,11 @@ def images_setup() -> tuple[Any, Any]:
     second corridor), the stereo cameras rendered at 5 Hz, 640x480, with a front-camera glare
     blackout of 8 s in the open corridor and a 3 s rear one overlapping it (both blind for 3 s).
     Renders are cached under ``$XDG_CACHE_HOME/fieldgraph/render`` (default ``~/.cache/...``)."""
+    import os
+
     from eval.render_run import RenderConfig
     from eval.simulate import BlackoutConfig, SimConfig, TagSimConfig
     from eval.world import BlockConfig
-
-    import os
 
     cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "fieldgraph" / "render"
     block = BlockConfig(n_rows=3, row_length_m=24.0, net_rows=(1, 2), qr_rows=(0,))
