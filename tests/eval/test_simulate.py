@@ -305,3 +305,18 @@ def test_bad_arguments(tmp_path) -> None:
     with pytest.raises(ConfigError, match="blackout"):
         simulate_run(tmp_path, sim=replace(SimConfig(), blackout=replace(SimConfig().blackout, corridor=9)))
     assert not (tmp_path / "gnss.csv").exists()
+
+
+def test_no_blackout_needs_no_valid_corridor(tmp_path) -> None:
+    from eval.simulate import BlackoutConfig
+    from eval.world import BlockConfig
+
+    block = BlockConfig(n_rows=2, row_length_m=6.0, net_rows=None, qr_rows=())
+    # One corridor only: the default blackout corridor (2) does not exist, but nothing is blacked out.
+    summary = simulate_run(tmp_path / "run", seed=0, preset="open", block=block,
+                           sim=SimConfig(blackout=BlackoutConfig(front_s=0.0, rear_s=0.0)))
+    assert summary.duration_s > 0
+    doc = json.loads((tmp_path / "run" / "sim.json").read_text())
+    assert doc["blackouts"] == {}
+    with pytest.raises(ConfigError, match="corridor must be in 0..0"):
+        simulate_run(tmp_path / "run2", seed=0, preset="open", block=block, sim=SimConfig())
