@@ -59,6 +59,8 @@ _GRAY_W = np.array([[0.299], [0.587], [0.114]], np.float32)
 _GRAY_MEAN_W = np.array([[0.299, 1.0 / 3.0], [0.587, 1.0 / 3.0], [0.114, 1.0 / 3.0]], np.float32)
 #: Rays whose hit lies this far below the net's lowest vertex are not cast against the net (m).
 _NET_Z_MARGIN = 0.05
+#: Rows per block of :func:`_rows_matmul` (OpenBLAS stays single-threaded below m*n*k = 262144).
+_MATMUL_ROWS = 16384
 
 
 @dataclass(frozen=True)
@@ -181,6 +183,18 @@ def _dir_norms(width: int, height: int, fx: float, fy: float, cx: float, cy: flo
     return np.linalg.norm(_pixel_dirs(width, height, fx, fy, cx, cy), axis=1).astype(np.float32)
 
 
+def _rows_matmul(a: npt.NDArray[Any], b: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    """``a @ b`` for a tall ``a`` (N,k), in blocks of rows small enough for BLAS to run on the calling
+    thread only: on a loaded machine a multi-threaded GEMM of (N,3) @ (3,3) waits for its worker threads
+    to be scheduled (measured 0.8 -> 70 ms on 2 busy cores). Same kernel per row: bit-identical result."""
+    if len(a) <= _MATMUL_ROWS:
+        return np.asarray(a @ b)
+    out = np.empty((len(a),) + b.shape[1:], np.result_type(a, b))
+    for s in range(0, len(a), _MATMUL_ROWS):
+        np.matmul(a[s:s + _MATMUL_ROWS], b, out=out[s:s + _MATMUL_ROWS])
+    return out
+
+
 def _hash01(x: npt.NDArray[np.int64]) -> NDArrayF32:
     """A fixed pseudo-random number in [0, 1) per integer (per-triangle tint)."""
     h = (x.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)
@@ -267,7 +281,7 @@ class Renderer:
         dirs_cam = _pixel_dirs(camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy)
         R = np.asarray(T_world_cam[:3, :3], dtype=np.float32)
         origin = np.asarray(T_world_cam[:3, 3], dtype=np.float32)
-        dirs = dirs_cam @ R.T
+        dirs = _rows_matmul(dirs_cam, R.T)
         ans = self._cast(self._rc, origin, dirs)
         t = ans["t_hit"].numpy()
         prim = ans["primitive_ids"].numpy().astype(np.int64)
@@ -406,7 +420,7 @@ class Renderer:
                 albedo[tag_loc] = (self._tag_albedo(camera, hits, tag_pix, np.take(obj_v, tag_loc))[:, None]
                                    * lk.wsum)
 
-            ndl = nrm @ light.sun_dir_world.astype(np.float32)
+            ndl = _rows_matmul(nrm, light.sun_dir_world.astype(np.float32))
             direct = np.maximum(ndl, np.float32(0.0))
             # light through a translucent leaf from behind
             leaf = np.flatnonzero(mat_v == MAT["leaf"])
@@ -508,7 +522,7 @@ class Renderer:
                 for dv in offs:
                     d_cam = np.stack([(u[sel] + du - camera.cx) / camera.fx, (v[sel] + dv - camera.cy) / camera.fy,
                                       np.ones(len(sel))], 1)
-                    d_t = d_cam @ (T_tag_world[:3, :3] @ R).T
+                    d_t = _rows_matmul(d_cam, (T_tag_world[:3, :3] @ R).T)
                     s = -o_t[2] / np.where(np.abs(d_t[:, 2]) > 1e-12, d_t[:, 2], 1e-12)
                     qx, qy = o_t[0] + s * d_t[:, 0], o_t[1] + s * d_t[:, 1]
                     col = np.clip(np.floor((qx + half) / tag.cell_m), 0, n_cells - 1).astype(np.int64)
@@ -550,7 +564,7 @@ class Renderer:
         if not len(sel):
             return
         p = hits.origin + t_c[hit, None] * np.take(hits.dirs, sel, axis=0)
-        u_block = p @ self._R_block_world[0]
+        u_block = _rows_matmul(p, self._R_block_world[0])
         seam = np.abs(np.mod(u_block, 3.0) - 1.5) > 1.5 - 0.04
         alpha = np.where(seam, 0.75, self.scene.config.net_coverage).astype(np.float32)[:, None]
         out[sel] = (1.0 - alpha) * out[sel] + alpha * net_col
