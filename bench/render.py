@@ -2,9 +2,9 @@
 
 (a) Scene: build time and triangle counts of the default 8-row x 60 m block (vineyard and orchard).
 (b) One cam_front view (640x480, 1 ray-casting thread) in a corridor, median of N runs per stage:
-    Embree BVH build, ray cast, shading + texture (+ net layer), noise, gamma/8-bit, PNG write (level
-    1). Beside it: the budget of the task (<= ~60 ms per view) and ``eval.tag_render`` (a tag-only
-    warp renderer, 3.5 ms, no geometry).
+    Embree BVH build, ray cast, shading + texture (+ net layer; RGB, and the one-channel gray path
+    of the stereo cameras), noise, gamma/8-bit, PNG write (level 1). Beside it: the budget of the
+    task (<= ~60 ms per view) and ``eval.tag_render`` (a tag-only warp renderer, 3.5 ms, no geometry).
 (c) ``render_run`` of one 60 m corridor pass at 10 Hz (cam_front and cam_rear stereo, cam_side
     RGB-D: 5 images per frame) on 2 worker processes: frames/s and total seconds; then the same
     again from the content cache.
@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from eval.render import Renderer
+from eval.render import _GRAY_W, Renderer
 from eval.render_run import RenderConfig, render_run
 from eval.scene import SceneConfig, build_scene
 from eval.simulate import SimConfig, build_rig
@@ -78,14 +78,15 @@ def main() -> None:
     bvh_s = time.perf_counter() - t
     r.render(cam.model, T)  # warm-up (Embree builds lazily on the first cast)
     hits = r.cast(cam.model, T)
-    rad, _, _ = r._shade(cam.model, hits)
+    rad, _, _ = r._shade(cam.model, hits, _GRAY_W)
     img = rad.reshape(480, -1)
     rng = np.random.default_rng(0)
     stages = {
         "ray cast": _median_ms(lambda: r.cast(cam.model, T), args.runs),
-        "shading + texture": _median_ms(lambda: r._shade(cam.model, hits), args.runs),
-        "noise": _median_ms(lambda: _add_noise(img.copy(), 1 / 255, Sensor().full_well_e, rng), args.runs),
-        "gamma + 8 bit": _median_ms(lambda: _encode(img.copy(), 2.2), args.runs),
+        "shading + texture (RGB)": _median_ms(lambda: r._shade(cam.model, hits), args.runs),
+        "shading + texture (gray)": _median_ms(lambda: r._shade(cam.model, hits, _GRAY_W), args.runs),
+        "noise (gray)": _median_ms(lambda: _add_noise(img.copy(), 1 / 255, Sensor().full_well_e, rng), args.runs),
+        "gamma + 8 bit (gray)": _median_ms(lambda: _encode(img.copy(), 2.2), args.runs),
     }
     view = r.render(cam.model, T, gray=True, noise=True, rng=rng)
     with tempfile.TemporaryDirectory() as d:
