@@ -602,18 +602,16 @@ def build_scene(world: World, config: SceneConfig | None = None, seed: int = 0) 
         # the hedge: four vertical walls of foliage on the surround's edge, facing inwards
         R = cfg.surround_m
         corners = np.array([[u0 - R, v0 - R], [u1 + R, v0 - R], [u1 + R, v1 + R], [u0 - R, v1 + R]])
-        hv, ht = [], []
-        for k in range(4):
-            a2, b2 = corners[k], corners[(k + 1) % 4]
-            seg = np.linspace(a2, b2, 9)  # 8 panels per side follow the terrain
-            low = lift(seg, -0.3)
-            high = lift(seg, cfg.hedge_height_m)
-            base = sum(len(x) for x in hv)
-            hv.append(np.concatenate([low, high]))
-            n9 = len(seg)
-            for m in range(n9 - 1):
-                ht.append([base + m, base + m + 1, base + n9 + m + 1])
-                ht.append([base + m, base + n9 + m + 1, base + n9 + m])
+        hv: list[NDArrayF] = []
+        ht: list[list[int]] = []
+        for side in range(4):
+            edge = np.linspace(corners[side], corners[(side + 1) % 4], 9)  # 8 panels per side follow the terrain
+            first = int(sum(len(x) for x in hv))
+            hv.append(np.concatenate([lift(edge, -0.3), lift(edge, cfg.hedge_height_m)]))
+            ne = len(edge)
+            for q_ in range(ne - 1):
+                ht.append([first + q_, first + q_ + 1, first + ne + q_ + 1])
+                ht.append([first + q_, first + ne + q_ + 1, first + ne + q_])
         mesh.add(np.concatenate(hv), np.asarray(ht), "leaf", ground_id[0])
 
     # 2. posts (octagonal, a face toward +-along and +-across: tag plates sit PLATE_GAP_M in front)

@@ -399,6 +399,8 @@ class RunPipeline:
             "world": self.world,
             "graph": self.pg,
             "values": main.result.values if main.result is not None else None,
+            "vo_steps": {v.camera: {"stamps": v.stamps, "n_inliers": v.n_inliers, "ok": v.ok, "reasons": v.reasons}
+                         for v in getattr(self, "vo_runs", [])},
         }
 
 

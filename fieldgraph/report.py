@@ -168,6 +168,13 @@ def _run_section(n: int, title: str, run: Mapping[str, Any]) -> str:
     else:
         parts.append('<p class="note">No ground truth: no error plot.</p>')
 
+    vo = report.get("vo") or {}
+    if vo.get("mode") == "images" and vo.get("cameras"):
+        parts.append("<h3>Stereo VO on the images</h3>")
+        parts.append(_vo_table(vo["cameras"]))
+        steps = run.get("vo_steps") or {}
+        if steps:
+            parts.append(_img(_vo_figure(steps, report.get("graph") or {}), f"VO inliers of {title}"))
     parts.append("<h3>Variants</h3>")
     parts.append(_variants_table(variants, trajectories))
     parts.append("<h3>Residuals per source</h3>")
@@ -182,6 +189,45 @@ def _run_section(n: int, title: str, run: Mapping[str, Any]) -> str:
         parts.append(_evaluation_table(evaluation))
     parts.append("</section>")
     return "\n".join(parts)
+
+
+def _vo_table(cameras: Mapping[str, Any]) -> str:
+    """Per camera: frames, failed steps by reason, speed, drift against the ground truth."""
+    head = ("<tr><th>camera</th><th>frames</th><th>failed steps</th><th>reasons</th><th>median inliers</th>"
+            "<th>fps (one core)</th><th>drift %</th><th>drift deg/m</th></tr>")
+    rows = []
+    for cam, c in cameras.items():
+        d = c.get("drift") or {}
+        reasons = ", ".join(f"{_e(k)} {_num(v)}" for k, v in (c.get("failures_by_reason") or {}).items()) or "-"
+        rows.append(f"<tr><td>{_e(cam)}</td><td>{_num(c.get('n_frames'))}</td><td>{_num(c.get('n_steps_failed'))}</td>"
+                    f"<td>{reasons}</td><td>{_num(c.get('median_inliers'), '.0f')}</td><td>{_num(c.get('fps'), '.1f')}</td>"
+                    f"<td>{_num(d.get('trans_pct'), '.2f')}</td><td>{_num(d.get('rot_deg_per_m'), '.4f')}</td></tr>")
+    return f"<table>{head}{''.join(rows)}</table>"
+
+
+def _vo_figure(steps: Mapping[str, Any], graph: Mapping[str, Any]) -> Figure:
+    """PnP inliers per frame and camera over time; failed frames marked, bridged keyframe steps shaded."""
+    fig = Figure(figsize=(11.0, 3.6), dpi=_FIG_DPI, layout="constrained")
+    ax = fig.add_subplot()
+    t0 = min(float(np.asarray(s["stamps"])[0]) for s in steps.values())
+    for k, (cam, s) in enumerate(steps.items()):
+        t = np.asarray(s["stamps"], dtype=np.float64) - t0
+        inl = np.asarray(s["n_inliers"], dtype=np.float64)
+        ok = np.asarray(s["ok"], dtype=bool)
+        color = _mpl(variant_color(f"vo_{k}", k))
+        ax.plot(t, np.where(ok, inl, np.nan), lw=0.8, color=color, label=f"{cam} inliers")
+        bad = np.flatnonzero(~ok[1:]) + 1
+        if len(bad):
+            ax.plot(t[bad], np.full(len(bad), -5.0 - 8.0 * k), "|", ms=6, color=color, label=f"{cam} failed")
+    labelled = False
+    for a, b in graph.get("bridged_intervals") or []:
+        ax.axvspan(a - t0, b - t0, color="0.6", alpha=0.4, lw=0, label=None if labelled else "bridged (motion)")
+        labelled = True
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("PnP inliers")
+    ax.grid(True, lw=0.3, alpha=0.5)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    return fig
 
 
 def _overview(report: Mapping[str, Any], run: Mapping[str, Any]) -> str:

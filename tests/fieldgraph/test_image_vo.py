@@ -6,6 +6,7 @@ shared by the tests of this module.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -36,8 +37,9 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def report(run_dir: Path) -> dict:
-    pipe = RunPipeline(run_dir, OptimizeConfig(vo="images", rerun=False, html=False), baselines=True)
+    pipe = RunPipeline(run_dir, OptimizeConfig(vo="images", rerun=False, html=True), baselines=True)
     rep = pipe.run()
+    pipe.write(run_dir.parent / "out", rep)
     rep["_odometry"] = {o.name: o for o in pipe.inputs.odometry}
     return rep
 
@@ -85,3 +87,10 @@ def test_no_images_is_a_clear_error(tmp_path: Path, run_dir: Path) -> None:
     shutil.copy(run_dir / "rig.yaml", bare / "rig.yaml")
     with pytest.raises(DatasetError, match="no stereo images"):
         image_vo.run_image_vo(RunFolder(bare))
+
+
+def test_report_html_has_the_vo_section(run_dir: Path, report: dict) -> None:
+    html = (run_dir.parent / "out" / "report.html").read_text()
+    assert "Stereo VO on the images" in html and 'alt="VO inliers of' in html
+    saved = json.loads((run_dir.parent / "out" / "report.json").read_text())
+    assert saved["vo"]["cameras"]["cam_front"]["failures_by_reason"].get("glare", 0) >= 5
