@@ -601,11 +601,11 @@ def build_scene(world: World, config: SceneConfig | None = None, seed: int = 0) 
     if cfg.surround_m > 0 and cfg.hedge_height_m > 0:
         # the hedge: four vertical walls of foliage on the surround's edge, facing inwards
         R = cfg.surround_m
-        corners = np.array([[u0 - R, v0 - R], [u1 + R, v0 - R], [u1 + R, v1 + R], [u0 - R, v1 + R]])
+        hedge_xy = np.array([[u0 - R, v0 - R], [u1 + R, v0 - R], [u1 + R, v1 + R], [u0 - R, v1 + R]])
         hv: list[NDArrayF] = []
         ht: list[list[int]] = []
-        for side in range(4):
-            edge = np.linspace(corners[side], corners[(side + 1) % 4], 9)  # 8 panels per side follow the terrain
+        for k4 in range(4):
+            edge = np.linspace(hedge_xy[k4], hedge_xy[(k4 + 1) % 4], 9)  # 8 panels per side follow the terrain
             first = int(sum(len(x) for x in hv))
             hv.append(np.concatenate([lift(edge, -0.3), lift(edge, cfg.hedge_height_m)]))
             ne = len(edge)
