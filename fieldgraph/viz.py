@@ -119,6 +119,8 @@ def log_artifacts(rec: rr.RecordingStream, artifacts: Mapping[str, Any]) -> None
         res = factor_residuals(graph, values)
         log_factors(rec, res)
         log_residuals(rec, res, clock)
+    for cam, steps in (artifacts.get("vo_steps") or {}).items():
+        log_vo(rec, cam, steps, clock)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -270,6 +272,21 @@ def log_residuals(rec: rr.RecordingStream, res: FactorResiduals, clock: _Clock) 
                                                       names=[f"{source} |r| (whitened)"]), static=True)
 
 
+def log_vo(rec: rr.RecordingStream, camera: str, steps: Mapping[str, Any], clock: _Clock) -> None:
+    """PnP inliers of each measured VO step at ``vo/<camera>/inliers`` and 1/0 per frame at
+    ``vo/<camera>/ok`` (0: the step was not measured: glare, no texture, few inliers)."""
+    t = _array(steps.get("stamps")).reshape(-1)
+    if not len(t):
+        return
+    ok = np.asarray(steps.get("ok"), dtype=bool).reshape(-1)
+    inl = _array(steps.get("n_inliers")).reshape(-1)
+    if ok.any():
+        rec.send_columns(f"vo/{camera}/inliers", indexes=[clock.column(t[ok])], columns=rr.Scalars.columns(scalars=inl[ok]))
+    rec.send_columns(f"vo/{camera}/ok", indexes=[clock.column(t)], columns=rr.Scalars.columns(scalars=ok.astype(np.float64)))
+    rec.log(f"vo/{camera}/inliers", rr.SeriesLines(names=[f"{camera} PnP inliers"]), static=True)
+    rec.log(f"vo/{camera}/ok", rr.SeriesLines(names=[f"{camera} step measured"]), static=True)
+
+
 # --------------------------------------------------------------------------------------------------
 # residuals
 # --------------------------------------------------------------------------------------------------
@@ -362,7 +379,10 @@ def _blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(origin="world", name="world", time_ranges=[upto_cursor]),
-            rrb.TimeSeriesView(origin="residuals", name="residuals (whitened)"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="residuals", name="residuals (whitened)"),
+                rrb.TimeSeriesView(origin="vo", name="stereo VO"),
+            ),
             column_shares=[3, 2],
         ),
     )

@@ -164,3 +164,14 @@ def test_factor_residuals_and_colors(artifacts: dict[str, Any]) -> None:
     c = residual_colors(np.array([0.0, 1.0, 2.0, 10.0, np.nan]))
     assert c.dtype == np.uint8 and c.shape == (5, 3)
     assert c[0, 1] > c[0, 0] and c[2, 0] > c[2, 1] and (c[3] == c[2]).all() and (c[4] == c[2]).all()
+
+
+def test_vo_steps_become_time_series(artifacts: dict[str, Any], tmp_path: Path) -> None:
+    stamps = artifacts["trajectories"]["fused_batch"].stamps[:20]
+    ok = np.ones(20, bool)
+    ok[[0, 7, 8]] = False
+    arts = {**artifacts, "vo_steps": {"cam_front": {"stamps": stamps, "ok": ok, "n_inliers": np.arange(20)}}}
+    write_recording(tmp_path / "vo.rrd", arts)
+    ents = read_back(tmp_path / "vo.rrd")
+    assert temporal_rows(ents["/vo/cam_front/inliers"]) == 17  # measured steps only
+    assert temporal_rows(ents["/vo/cam_front/ok"]) == 20
