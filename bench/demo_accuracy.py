@@ -4,7 +4,10 @@ Runs exactly what ``fieldgraph demo`` runs (simulate -> build -> batch / GNC / i
 EKF, GNSS-only and odometry-only baselines -> evaluate), prints the ATE table with the baselines
 beside the smoother, per-zone errors, smoother agreement and the acceptance checks.
 
-    .venv/bin/python bench/demo_accuracy.py [--seeds 0,1,2] [--json PATH]
+    .venv/bin/python bench/demo_accuracy.py [--seeds 0,1,2] [--vo sim|images] [--json PATH]
+
+``--vo images`` runs ``fieldgraph demo --vo images``: the smaller rendered block, stereo VO on the
+images instead of the simulated odometry (renders cached under ``$XDG_CACHE_HOME/fieldgraph``).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from fieldgraph.demo import acceptance, format_table, run_demo
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", default="0")
+    ap.add_argument("--vo", choices=["sim", "images"], default="sim")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -32,7 +36,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
             cfg = OptimizeConfig(html=False, rerun=False)
-            summary = run_demo(Path(d), ["open", "net", "net-multipath"], seed=seed, config=cfg)
+            summary = run_demo(Path(d), ["open", "net", "net-multipath"], seed=seed, config=cfg, vo=args.vo)
             dt = time.perf_counter() - t0
         reports = summary["reports"]
         print(f"== seed {seed} ({dt:.1f} s)")
@@ -52,6 +56,7 @@ def main() -> None:
                             "agreement": r.get("agreement")} for p, r in reports.items()}
         allres[seed]["acceptance"] = acceptance(reports)
         allres[seed]["time_s"] = dt
+        allres[seed]["vo"] = {p: r.get("vo") for p, r in reports.items()}
     if args.json:
         args.json.write_text(json.dumps(allres, indent=2, default=float))
 

@@ -49,9 +49,15 @@ class GraphConfig:
     wheel_noise: OdomNoise = field(default_factory=_wheel_noise)
     """Noise of wheel odometry per step (planar: z, roll, pitch loose)."""
     vo_cov_inflation: float = 3.0
-    """A VO source with measured step covariances (image VO): each sigma is the larger of the noise
-    model's and this factor times the measured one (the inlier-geometry covariance ignores depth
-    noise and biases, so it is optimistic); 0 ignores measured covariances."""
+    """A VO source with measured step covariances (image VO): each sigma is the larger of
+    ``vo_measured_floor``'s and this factor times the measured one (the inlier-geometry covariance
+    ignores depth noise and biases, so it is optimistic); 0 ignores measured covariances (such a
+    source then gets ``vo_noise`` like any other)."""
+    vo_measured_floor: OdomNoise = field(default_factory=lambda: OdomNoise(
+        trans_frac=0.005, rot_rad_per_m=0.0005, rot_frac=0.01, min_trans_m=0.002, min_rot_rad=0.0005))
+    """The least sigma a VO step with a measured covariance gets (0.5 % of distance, 0.03 deg/m):
+    the measured covariance decides the weight above it, so a camera whose geometry is worse (a
+    rear camera with receding features, a half-blinded one) weighs less in the fusion."""
     motion_trans_m_per_s: float = 0.3
     """Constant-velocity bridge: translation sigma per second of the bridged step (m/s)."""
     motion_rot_rad_per_s: float = 0.1
@@ -182,6 +188,7 @@ def build_graph(inputs: GraphInputs, config: GraphConfig | None = None,
         noise_of[o.name] = cfg.vo_noise
         if o.step_cov is not None and cfg.vo_cov_inflation > 0:
             measured[o.name] = o.relative_covs(stamps)
+            noise_of[o.name] = cfg.vo_measured_floor
     if inputs.wheel is not None:
         per_source["wheel"] = inputs.wheel.relatives(stamps)
         noise_of["wheel"] = cfg.wheel_noise
