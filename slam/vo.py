@@ -80,6 +80,13 @@ class VoConfig:
     """KLT iterations per level (count)."""
     fb_max_px: float = 1.0
     """Forward-backward KLT check: max distance of a point tracked there and back (px)."""
+    presmooth_sigma_px: float = 0.7
+    """Gaussian blur (sigma, px) of both images before tracking and stereo matching; 0 disables it.
+    Point-sampled (aliased) foliage otherwise biases KLT's sub-pixel positions (vineyard drift: docs/vo.md)."""
+    track_from: Literal["keyframe", "previous"] = "keyframe"
+    """Temporal KLT source: ``'keyframe'`` tracks every frame from the keyframe's left image (the
+    previous frame's positions as the initial guess), so a feature's position is not a sum of
+    per-frame KLT errors; ``'previous'`` chains frame-to-frame KLT (the old behaviour)."""
     stereo_matcher: Literal["ncc", "klt"] = "ncc"
     """Left->right matching: NCC search along the row then KLT refinement, or KLT from zero disparity."""
     stereo_gain_compensation: bool = True
@@ -155,6 +162,10 @@ class VoConfig:
             raise ConfigError(f"VoConfig.min_inliers: PnP RANSAC needs >= 6 points, got {self.min_inliers}")
         if not 0 < self.ransac_confidence < 1 or not 0 <= self.kf_min_inlier_ratio <= 1:
             raise ConfigError("VoConfig: ransac_confidence must be in (0, 1) and kf_min_inlier_ratio in [0, 1]")
+        if self.track_from not in ("keyframe", "previous"):
+            raise ConfigError(f"VoConfig.track_from: must be keyframe|previous, got {self.track_from!r}")
+        if not self.presmooth_sigma_px >= 0:
+            raise ConfigError(f"VoConfig.presmooth_sigma_px: must be >= 0, got {self.presmooth_sigma_px}")
         if self.stereo_matcher not in ("ncc", "klt"):
             raise ConfigError(f"VoConfig.stereo_matcher: must be ncc|klt, got {self.stereo_matcher!r}")
         if self.stereo_ncc_half_px < 1 or self.stereo_refine_levels < 0 or not self.stereo_refine_max_px > 0:
@@ -206,6 +217,8 @@ class _Keyframe:
 
     points_kf: NDArrayF  # (N,3) metres
     n_initial: int
+    image: Image | None = None  # the keyframe's left image
+    pts_kf: npt.NDArray[np.float32] | None = None  # (N,2) the features' positions in it
 
 
 class StereoVO:
@@ -242,6 +255,11 @@ class StereoVO:
             raise ConfigError(f"StereoVO.process: need two equal-size grayscale images, got {left.shape} and {right.shape}")
         t0 = time.perf_counter()
         times: dict[str, float] = {"check": 0.0, "detect": 0.0, "stereo": 0.0, "track": 0.0, "pnp": 0.0}
+        raw_left = left  # the image check keeps its thresholds on the raw image
+        if self.config.presmooth_sigma_px > 0:
+            sg = self.config.presmooth_sigma_px
+            left = np.asarray(cv2.GaussianBlur(left, (0, 0), sg), np.uint8)
+            right = np.asarray(cv2.GaussianBlur(right, (0, 0), sg), np.uint8)
         prev_left, kf = self._prev_left, self._kf
         self._prev_left = left
 
@@ -254,7 +272,7 @@ class StereoVO:
             return step
 
         # 0. A blinded or textureless camera: report it, drop the keyframe, measure nothing.
-        blind = self.check_image(left)
+        blind = self.check_image(raw_left)
         times["check"] = (time.perf_counter() - t0) * 1e3
         if blind is not None:
             self._kf, self._pts_prev = None, np.zeros((0, 2), np.float32)
@@ -269,13 +287,19 @@ class StereoVO:
 
         # 1. Track the features from the previous left image.
         ts = time.perf_counter()
-        pts_curr, good = self._track(prev_left, left, self._pts_prev)
+        from_kf = self.config.track_from == "keyframe" and kf.image is not None and kf.pts_kf is not None
+        if from_kf:
+            assert kf.image is not None and kf.pts_kf is not None
+            pts_curr, good = self._track(kf.image, left, kf.pts_kf, self._pts_prev)
+        else:
+            pts_curr, good = self._track(prev_left, left, self._pts_prev)
         times["track"] = (time.perf_counter() - ts) * 1e3
         n_tracked = int(good.sum())
         if n_tracked < self.config.min_tracked:
             made = self._new_keyframe(left, right, np.zeros((0, 2), np.float32), times)
             return finish(VoStep(stamp, np.eye(4), False, "few_features", n_tracked, keyframe=made))
         points_kf, pts_curr = kf.points_kf[good], pts_curr[good]
+        pts_kf2d = kf.pts_kf[good] if kf.pts_kf is not None else None
 
         # 2. Pose of the current frame in the keyframe.
         ts = time.perf_counter()
@@ -290,6 +314,7 @@ class StereoVO:
 
         # 3. Keep the inliers; start a new keyframe when the rules say so.
         kf.points_kf = points_kf
+        kf.pts_kf = pts_kf2d[inliers] if pts_kf2d is not None else None
         self._pts_prev = pts_curr.astype(np.float32)
         self._T_kf_prev = T_kf_curr
         made = False
@@ -318,14 +343,24 @@ class StereoVO:
 
     # --- stages --------------------------------------------------------------------------------------
     def _track(
-        self, img0: Image, img1: Image, pts0: npt.NDArray[np.float32]
+        self, img0: Image, img1: Image, pts0: npt.NDArray[np.float32], guess: npt.NDArray[np.float32] | None = None
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
-        """KLT ``pts0`` (N,2) from img0 to img1 with a forward-backward check: positions and a mask."""
+        """KLT ``pts0`` (N,2) from img0 to img1 with a forward-backward check: positions and a mask.
+
+        ``guess`` (N,2): initial positions in img1 (``OPTFLOW_USE_INITIAL_FLOW``); the backward pass
+        then starts from ``pts0``.
+        """
         if len(pts0) == 0:
             return pts0.copy(), np.zeros(0, bool)
-        p0 = pts0.reshape(-1, 1, 2)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, None, **self._klt)  # type: ignore[call-overload]
-        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, None, **self._klt)  # type: ignore[call-overload]
+        p0 = np.ascontiguousarray(pts0.reshape(-1, 1, 2), np.float32)
+        if guess is None:
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, None, **self._klt)  # type: ignore[call-overload]
+            p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, None, **self._klt)  # type: ignore[call-overload]
+        else:
+            flag = cv2.OPTFLOW_USE_INITIAL_FLOW
+            p1 = np.ascontiguousarray(guess.reshape(-1, 1, 2), np.float32).copy()
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, p1, flags=flag, **self._klt)  # type: ignore[call-overload]
+            p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, p0.copy(), flags=flag, **self._klt)  # type: ignore[call-overload]
         p1 = p1.reshape(-1, 2)
         fb = np.linalg.norm(p0b.reshape(-1, 2) - pts0, axis=1)
         h, w = img1.shape
@@ -440,7 +475,7 @@ class StereoVO:
             log.debug("keyframe: only %d stereo points (< min_tracked %d)", int(good.sum()), self.config.min_tracked)
             self._kf, self._pts_prev = None, np.zeros((0, 2), np.float32)
             return False
-        self._kf = _Keyframe(points[good], int(good.sum()))
+        self._kf = _Keyframe(points[good], int(good.sum()), left, pts[good])
         self._pts_prev = pts[good]
         return True
 

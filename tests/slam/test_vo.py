@@ -85,9 +85,14 @@ def scene() -> PlaneScene:
     return PlaneScene()
 
 
-def test_synthetic_motion_recovered(scene: PlaneScene) -> None:
+@pytest.mark.parametrize(
+    "config",
+    [VoConfig(), VoConfig(track_from="previous", presmooth_sigma_px=0.0)],
+    ids=["keyframe-klt+smooth", "chained-klt"],
+)
+def test_synthetic_motion_recovered(scene: PlaneScene, config: VoConfig) -> None:
     n = 10
-    vo = StereoVO(CAMERA, VoConfig())
+    vo = StereoVO(CAMERA, config)
     T_world_cam = np.eye(4)
     for k in range(n):
         left, right = scene.pair(_motion(k))
@@ -192,6 +197,10 @@ def test_config_validation() -> None:
         VoConfig(min_disparity_px=10.0, max_disparity_px=5.0)
     with pytest.raises(ConfigError, match="min_inliers"):
         VoConfig(min_inliers=3)
+    with pytest.raises(ConfigError, match="track_from"):
+        VoConfig(track_from="frame")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="presmooth_sigma_px"):
+        VoConfig(presmooth_sigma_px=-1.0)
 
 
 # --- real images: EuRoC V1_01 snippet, rotation against the integrated gyro -------------------------
