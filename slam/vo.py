@@ -5,9 +5,11 @@ Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
 0. *Check*: a cheap look at a 4x-downsampled left image before any tracking: mostly saturated or
    washed out gives ``reason='glare'``, too little contrast or gradient energy ``'no_texture'``, so a
    blinded camera is reported as such rather than as a tracking failure.
-1. *Track*: KLT (pyramidal Lucas-Kanade) carries the 2D features from the previous left image into
-   the current one, with a forward-backward check; each feature keeps the 3D point it was given at
-   its keyframe.
+1. *Track*: both images are blurred a little (``presmooth_sigma_px``: aliased texture biases
+   KLT), then KLT (pyramidal Lucas-Kanade) carries the 2D features from the keyframe's left image
+   into the current one, the previous frame's positions as the initial guess, with a
+   forward-backward check (``track_from='previous'`` chains frame-to-frame instead); each feature
+   keeps the 3D point it was given at its keyframe.
 2. *Pose*: ``cv2.solvePnPRansac`` (keyframe 3D points, current 2D points) then
    ``cv2.solvePnPRefineLM`` on the inliers gives ``T_kf_curr``; the step reported is
    ``T_prev_curr = inv(T_kf_prev) @ T_kf_curr``. Measuring against the keyframe rather than the
