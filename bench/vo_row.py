@@ -8,7 +8,10 @@ for the dual-camera estimate (both VO sources fused in the pose graph, no GNSS, 
 run blinds the front camera with sun glare for 20 % of the row (12 s of the up pass) and reports
 how much the dual estimate degrades.
 
-    python bench/vo_row.py [--seed 0] [--out /tmp/vo_row] [--json out.json]
+    python bench/vo_row.py [--seed 0] [--out /tmp/vo_row] [--reuse] [--json out.json]
+
+``--reuse`` keeps run folders already rendered under ``--out`` (same seed) and only reruns the VO:
+rendering the two runs takes ~15-30 min on 2 cores, the VO ~30 s.
 """
 
 from __future__ import annotations
@@ -99,12 +102,15 @@ def _dual(odoms: list[Any], gt: Trajectory) -> tuple[Trajectory, Any]:
     return Trajectory(traj.stamps, np.einsum("ij,njk->nik", T_fix, traj.poses)), rep
 
 
-def run_case(out: Path, seed: int, blind_front: bool) -> dict[str, Any]:
+def run_case(out: Path, seed: int, blind_front: bool, reuse: bool = False) -> dict[str, Any]:
     block, sim = _setup(blind_front)
     run_dir = out / ("blind_front" if blind_front else "clear")
     t0 = time.perf_counter()
-    simulate_run(run_dir, seed=seed, preset="open", block=block, sim=sim)
-    t_render = time.perf_counter() - t0
+    done = run_dir / "sim.json"
+    reused = reuse and done.is_file() and json.loads(done.read_text()).get("seed") == seed
+    if not reused:
+        simulate_run(run_dir, seed=seed, preset="open", block=block, sim=sim)
+    t_render = float("nan") if reused else time.perf_counter() - t0
     run = RunFolder(run_dir)
     gt = run.groundtruth()
     t0 = time.perf_counter()
@@ -131,12 +137,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("/tmp/fieldgraph_vo_row"))
+    ap.add_argument("--reuse", action="store_true", help="keep run folders already rendered under --out")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    clear = run_case(args.out, args.seed, blind_front=False)
-    blind = run_case(args.out, args.seed, blind_front=True)
+    clear = run_case(args.out, args.seed, blind_front=False, reuse=args.reuse)
+    blind = run_case(args.out, args.seed, blind_front=True, reuse=args.reuse)
     print(f"Stereo VO on a rendered {ROW_M:.0f} m row, up and back, 640x480 at 10 Hz, seed {args.seed}")
-    print(f"render {clear['render_s']:.0f} s, VO {clear['vo_s']:.0f} s (2 cameras, 2 processes)\n")
+    rendered = "reused" if clear["render_s"] != clear["render_s"] else f"{clear['render_s']:.0f} s"
+    print(f"render {rendered}, VO {clear['vo_s']:.0f} s (2 cameras, 2 processes)\n")
     print(f"{'estimate':<22}{'pass':<7}{'drift %':>9}{'deg/m':>9}{'target':>22}")
     for cam, c in clear["cameras"].items():
         for p in ("up", "back", "both"):

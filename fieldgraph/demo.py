@@ -107,9 +107,9 @@ def _tag_error_data() -> dict[str, Any] | None:
 
 
 def images_setup() -> tuple[Any, Any]:
-    """Block and simulation of ``demo --vo images``: a smaller block (3 rows of 24 m, the net over the
-    second corridor), the stereo cameras rendered at 5 Hz, 640x480, with a front-camera glare
-    blackout of 8 s in the open corridor and a 3 s rear one overlapping it (both blind for 3 s).
+    """Block and simulation of ``demo --vo images``: a smaller block (3 rows of 18 m, the net over the
+    second corridor), the stereo cameras rendered at 4 Hz, 480x360, with a front-camera glare
+    blackout of 6 s in the open corridor and a 3 s rear one overlapping it (both blind for 3 s).
     Renders are cached under ``$XDG_CACHE_HOME/fieldgraph/render`` (default ``~/.cache/...``)."""
     import os
 
@@ -118,11 +118,13 @@ def images_setup() -> tuple[Any, Any]:
     from eval.world import BlockConfig
 
     cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "fieldgraph" / "render"
-    block = BlockConfig(n_rows=3, row_length_m=24.0, net_rows=(1, 2), qr_rows=(0,))
-    # The stereo cameras only: the side RGB-D camera serves mapping, not localization.
+    block = BlockConfig(n_rows=3, row_length_m=18.0, net_rows=(1, 2), qr_rows=(0,))
+    # The stereo cameras only (the side RGB-D camera serves mapping, not localization), at 480x360
+    # and 4 Hz: about 4 x 790 ray-cast views per GNSS scene (open, net), a few minutes on 2 cores.
     sim = SimConfig(tags=TagSimConfig(stops=True, render=False),
-                    blackout=BlackoutConfig(front_s=8.0, rear_s=3.0, rear_offset_s=4.0, corridor=0),
-                    render=RenderConfig(rate_hz=5.0, cameras=("cam_front", "cam_rear"), cache_dir=str(cache)))
+                    blackout=BlackoutConfig(front_s=6.0, rear_s=3.0, rear_offset_s=2.0, corridor=0),
+                    render=RenderConfig(rate_hz=4.0, cameras=("cam_front", "cam_rear"), resolution_scale=0.75,
+                                        cache_dir=str(cache)))
     return block, sim
 
 

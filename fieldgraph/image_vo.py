@@ -1,7 +1,7 @@
 """Visual odometry from a run's images: stereo VO per camera -> graph odometry sources, and its report.
 
 ``run_image_vo`` runs :class:`slam.vo.StereoVO` over ``cameras/<cam>/left|right`` of every stereo
-camera of the rig (one worker process per camera), and turns the steps into
+camera of the rig (one spawned worker process per camera), and turns the steps into
 :class:`slam.odometry.CameraOdometry` sources named ``vo_front`` / ``vo_rear`` (``cam_<x>`` ->
 ``vo_<x>``) with the measured step covariances. A step the VO could not measure (glare, no
 texture, few inliers) starts a new segment, so the graph never sees motion across it; the
@@ -162,7 +162,9 @@ def run_image_vo(run: RunFolder, cameras: Sequence[str] | None = None, config: V
     if todo:
         n_workers = min(len(todo), workers or min(2, os.cpu_count() or 1))
         if n_workers > 1:
-            with ProcessPoolExecutor(n_workers, mp_context=get_context("fork")) as ex:
+            # spawn, not fork: a fork of a process that has run the renderer's pool, open3d or the
+            # tag detector can inherit a held lock and hang (seen in `demo --vo images`)
+            with ProcessPoolExecutor(n_workers, mp_context=get_context("spawn")) as ex:
                 futures = {c: ex.submit(_run_camera, str(run.path), c, cfg) for c in todo}
                 results = {c: f.result() for c, f in futures.items()}
         else:
