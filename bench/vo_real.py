@@ -34,10 +34,10 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial.transform import Rotation
 
 from slam import se3
 from slam.datasets import EurocStereo, KittiMono
+from slam.imu import integrate_gyro
 from slam.mono_vo import MonoVoConfig, direction_error_deg, rotation_error_deg, run_mono_vo
 from slam.trajectory import atomic_write_text
 from slam.vo import VoConfig, run_vo
@@ -48,17 +48,6 @@ KITTI = DATA / "kitti_odometry_mono_snippets" / "KITTI_sequence_1"
 EUROC = DATA / "euroc_v101_micro_stereo_imu"
 #: The stereo matcher as it was before issue 4 (the baseline column).
 VO_BEFORE = VoConfig(stereo_matcher="klt", stereo_gain_compensation=False)
-
-
-def integrate_gyro(stamps: NDArrayF, gyro: NDArrayF, t0: float, t1: float) -> NDArrayF:
-    """R_b0_b1 (3,3) from body rates (N,3) rad/s over [t0, t1]: midpoint rate, ``R <- R Exp(w dt)``."""
-    inside = (stamps > t0) & (stamps < t1)
-    ts = np.concatenate([[t0], stamps[inside], [t1]])
-    w = np.column_stack([np.interp(ts, stamps, gyro[:, i]) for i in range(3)])
-    R = np.eye(3)
-    for k in range(len(ts) - 1):
-        R = R @ Rotation.from_rotvec(0.5 * (w[k] + w[k + 1]) * (ts[k + 1] - ts[k])).as_matrix()
-    return R
 
 
 def _stats(x: list[float]) -> dict[str, float]:

@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 from slam import se3
 from slam.camera import CameraModel, StereoCamera
 from slam.errors import ConfigError
+from slam.imu import integrate_gyro
 from slam.vo import StereoVO, VoConfig, run_vo
 
 NDArrayF = npt.NDArray[np.float64]
@@ -204,15 +205,6 @@ def test_config_validation() -> None:
 
 
 # --- real images: EuRoC V1_01 snippet, rotation against the integrated gyro -------------------------
-def integrate_gyro(stamps: NDArrayF, gyro: NDArrayF, t0: float, t1: float) -> NDArrayF:
-    """R_b0_b1 from body-frame rates (N,3) rad/s over [t0, t1], midpoint rule, ends interpolated."""
-    inside = (stamps > t0) & (stamps < t1)
-    ts = np.concatenate([[t0], stamps[inside], [t1]])
-    w = np.column_stack([np.interp(ts, stamps, gyro[:, i]) for i in range(3)])
-    R = np.eye(3)
-    for k in range(len(ts) - 1):
-        R = R @ Rotation.from_rotvec(0.5 * (w[k] + w[k + 1]) * (ts[k + 1] - ts[k])).as_matrix()
-    return R
 
 
 def test_euroc_rotation_agrees_with_gyro(data_dir: Path) -> None:
