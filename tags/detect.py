@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import os
 from collections.abc import Sequence
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -176,7 +175,10 @@ def refine_corners_subpix(
 
 
 def _default_threads() -> int:
-    return max(1, min(4, os.cpu_count() or 1))
+    # One thread: libapriltag's worker pool has a data race in its union-find (AprilRobotics/apriltag
+    # #387, #184) that segfaulted here about once in a few thousand frames with 2 threads. Pass
+    # ``threads=`` to trade that risk for speed.
+    return 1
 
 
 # ---------------------------------------------------------------------------------------------------
