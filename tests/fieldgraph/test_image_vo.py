@@ -30,7 +30,9 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     block = BlockConfig(n_rows=2, row_length_m=8.0, net_rows=None, qr_rows=())
     sim = SimConfig(tags=TagSimConfig(stops=False, render=False),
                     blackout=BlackoutConfig(front_s=BLIND[1] - BLIND[0], rear_s=0.0, front_start_s=BLIND[0]),
-                    render=RenderConfig(rate_hz=5.0, cameras=("cam_front", "cam_rear"), resolution_scale=0.5))
+                    # one render process: no fork late in a long test session (tests/eval covers 2 workers)
+                    render=RenderConfig(rate_hz=5.0, cameras=("cam_front", "cam_rear"), resolution_scale=0.5,
+                                        n_workers=1))
     simulate_run(out, seed=3, preset="open", block=block, sim=sim)
     return out
 
