@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import platform
-import re
 import time
 from collections.abc import Callable
 from functools import partial
@@ -41,8 +40,8 @@ from tags.detect import (
     QrDecoder,
     QrDetector,
     TagDetector,
-    apriltag3_to_types,
     quad_side_px,
+    read_apriltag_reference,
     refine_corners_subpix,
 )
 from tags.pose import estimate_pose
@@ -83,16 +82,6 @@ def read_gray(path: Path) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------------
 # matching
-
-
-def load_expected(txt: Path) -> list[tuple[int, NDArrayF]]:
-    """AprilTag test .txt ``id, (x1 y1), (x2 y2), (x3 y3), (x4 y4)`` -> [(id, corners (4,2))] in our convention."""
-    out = []
-    for line in txt.read_text().splitlines():
-        nums = re.findall(r"-?\d+(?:\.\d+)?", line)
-        if len(nums) == 9:
-            out.append((int(nums[0]), apriltag3_to_types(np.array(nums[1:], dtype=float).reshape(4, 2))))
-    return out
 
 
 def match(dets: list[Detection], expected: list[tuple[int, NDArrayF]]) -> tuple[list[float], int, int]:
@@ -140,7 +129,7 @@ def bench_apriltag_real(data: Path) -> dict[str, Any]:
         errs: list[float] = []
         found = total = unmatched = 0
         for jpg in nasa:
-            expected = load_expected(jpg.with_suffix(".txt"))
+            expected = read_apriltag_reference(jpg.with_suffix(".txt"))
             e, f, u = match(det.detect(read_gray(jpg)), expected)
             errs += e
             found += f

@@ -54,7 +54,10 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
+import re
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import cv2
@@ -137,6 +140,19 @@ def apriltag3_to_types(corners_native: npt.ArrayLike) -> NDArrayF:
     """
     c = np.asarray(corners_native, dtype=np.float64).reshape(4, 2)
     return c[list(APRILTAG3_TO_TYPES)] + APRILTAG3_PIXEL_OFFSET_PX
+
+
+def read_apriltag_reference(path: str | os.PathLike[str]) -> list[tuple[int, NDArrayF]]:
+    """The AprilTag library's reference answers for a test image (``<image>.txt``, one tag per line:
+    ``id, (x1 y1), (x2 y2), (x3 y3), (x4 y4)`` in the library's corner order and pixel convention)
+    -> ``[(id, corners (4,2))]`` in ``tags.types`` order and OpenCV pixels. Lines without nine
+    numbers (headers, blanks) are skipped."""
+    out = []
+    for line in Path(path).read_text().splitlines():
+        nums = re.findall(r"-?\d+(?:\.\d+)?", line)
+        if len(nums) == 9:
+            out.append((int(nums[0]), apriltag3_to_types(np.array(nums[1:], dtype=float).reshape(4, 2))))
+    return out
 
 
 def quad_side_px(corners_px: NDArrayF) -> float:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -23,6 +22,7 @@ from tags.detect import (
     apriltag3_to_types,
     detect_image,
     make_detector,
+    read_apriltag_reference,
     to_gray,
 )
 from tags.qr import parse_payload
@@ -228,15 +228,6 @@ def test_wechat_alone_reads_one_code_and_rejected_payloads_have_no_id() -> None:
 # --- real photos (shared data) -------------------------------------------------------------------------
 
 
-def _expected(txt: Path) -> list[tuple[int, np.ndarray]]:
-    out = []
-    for line in txt.read_text().splitlines():
-        nums = re.findall(r"-?\d+(?:\.\d+)?", line)
-        if len(nums) == 9:
-            out.append((int(nums[0]), apriltag3_to_types(np.array(nums[1:], dtype=float).reshape(4, 2))))
-    return out
-
-
 def test_nasa_photos_apriltag3(data_dir: Path) -> None:
     """>= 95 % of the expected tags with the right id, median corner error <= 0.5 px (the issue's line),
     with quad_decimate 1 (the reference's setting; the default 2 misses the smallest of these tags)."""
@@ -246,7 +237,7 @@ def test_nasa_photos_apriltag3(data_dir: Path) -> None:
     errs, found, total = [], 0, 0
     for jpg in photos:
         dets = det.detect(_gray(jpg))
-        for tag_id, c in _expected(jpg.with_suffix(".txt")):
+        for tag_id, c in read_apriltag_reference(jpg.with_suffix(".txt")):
             total += 1
             near = [d for d in dets if np.linalg.norm(d.corners_px.mean(0) - c.mean(0)) < 5.0]
             if near and near[0].tag_id == tag_id:
