@@ -74,20 +74,8 @@ def _drift(est: Trajectory, gt: Trajectory, t0: float, t1: float) -> dict[str, f
     return {"trans_pct": d["trans_pct"], "rot_deg_per_m": d["rot_deg_per_m"], "n": d["n_segments"]}
 
 
-def _per_segment(odom: Any, gt: Trajectory, t0: float, t1: float) -> dict[str, float]:
-    """Drift of one VO source inside [t0, t1], segment by segment (weighted by window counts)."""
-    t = r = 0.0
-    n = 0
-    for tr in image_vo.base_trajectory(odom):
-        m = (tr.stamps >= t0) & (tr.stamps <= t1)
-        if m.sum() < 10:
-            continue
-        d = _drift(tr[m], gt, t0, t1)
-        if d["n"]:
-            t += d["trans_pct"] * d["n"]
-            r += d["rot_deg_per_m"] * d["n"]
-            n += d["n"]
-    return {"trans_pct": t / n if n else float("nan"), "rot_deg_per_m": r / n if n else float("nan"), "n": n}
+def _seg(d: dict[str, Any]) -> dict[str, float]:
+    return {"trans_pct": d["trans_pct"], "rot_deg_per_m": d["rot_deg_per_m"], "n": d["n_segments"]}
 
 
 def _dual(odoms: list[Any], gt: Trajectory) -> tuple[Trajectory, Any]:
@@ -125,8 +113,8 @@ def run_case(out: Path, seed: int, blind_front: bool, reuse: bool = False) -> di
         s = v.summary()
         res["cameras"][v.camera] = {
             "fps": s["fps"], "failed": s["n_steps_failed"], "failures": s["failures_by_reason"],
-            **{name: _per_segment(o, gt, a, b) for name, a, b in passes},
-            "both": _per_segment(o, gt, passes[0][1], passes[1][2]),
+            **{name: _seg(image_vo.vo_drift(o, gt, LENGTHS, (a, b))) for name, a, b in passes},
+            "both": _seg(image_vo.vo_drift(o, gt, LENGTHS, (passes[0][1], passes[1][2]))),
         }
     res["dual"] = {name: _drift(dual, gt, a, b) for name, a, b in passes}
     res["dual"]["both"] = _drift(dual, gt, passes[0][1], passes[1][2])

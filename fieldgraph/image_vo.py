@@ -193,18 +193,20 @@ def base_trajectory(odom: CameraOdometry) -> list[Trajectory]:
     return out
 
 
-def vo_drift(odom: CameraOdometry, gt: Trajectory, lengths_m: Sequence[float] = (10.0, 20.0, 30.0, 40.0, 50.0)
-             ) -> dict[str, Any]:
+def vo_drift(odom: CameraOdometry, gt: Trajectory, lengths_m: Sequence[float] = (10.0, 20.0, 30.0, 40.0, 50.0),
+             window: tuple[float, float] | None = None) -> dict[str, Any]:
     """KITTI-style drift of one VO source against ``gt`` (``T_world_base``), over its segments.
 
     Segments are scored separately (no motion is defined across them) and the per-length errors of all
-    segments are averaged, weighted by their counts; lengths longer than every segment are skipped."""
+    segments are averaged, weighted by their counts; lengths longer than every segment are skipped.
+    ``window`` (t0, t1) s: score only the poses inside it (one pass of a drive, say)."""
     from eval import metrics
 
+    t0, t1 = (gt.stamps[0], gt.stamps[-1]) if window is None else (max(window[0], gt.stamps[0]), min(window[1], gt.stamps[-1]))
     t_sum = r_sum = 0.0
     n_all = 0
     for tr in base_trajectory(odom):
-        inside = (tr.stamps >= gt.stamps[0]) & (tr.stamps <= gt.stamps[-1])
+        inside = (tr.stamps >= t0) & (tr.stamps <= t1)
         tr = tr[inside]
         if len(tr) < 2:
             continue
