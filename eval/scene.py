@@ -170,6 +170,11 @@ class SceneConfig:
     """Texels along one edge of each material's texture tile (a power of two)."""
     looks: dict[str, MaterialLook] = field(default_factory=_default_looks)
     """Appearance per material (gravel, grass, wood, bark, wire, leaf, grape, apple)."""
+    gaps: tuple[tuple[int, float, float, float], ...] = ()
+    """Explicit canopy gaps ``(row, u_m, height_m, radius_m)`` added to the random ones: ``u_m`` along
+    the row from its start, ``height_m`` above ground. Unlike a random gap (leaves whose centre falls
+    inside are dropped, so neighbours reach in by up to half a leaf), an explicit gap is clear: every
+    leaf that could reach inside its radius is dropped (test canopies with a known gap area)."""
 
     def __post_init__(self) -> None:
         if self.crop not in ("vineyard", "orchard"):
@@ -190,6 +195,9 @@ class SceneConfig:
             lo, hi = getattr(c, name)
             if not 0 < lo <= hi:
                 raise ConfigError(f"scene.{self.crop}: {name} must be a range 0 < lo <= hi metres, got {(lo, hi)}")
+        for g in self.gaps:
+            if len(g) != 4 or not g[3] > 0:
+                raise ConfigError(f"scene: a gap is (row, u_m, height_m, radius_m > 0), got {g}")
         if self.surround_m < 0 or self.hedge_height_m < 0:
             raise ConfigError("scene: surround_m and hedge_height_m must be >= 0 metres")
         if not (self.ground_step_m > 0 and self.net_step_m > 0 and self.gravel_half_width_m >= 0):
@@ -219,6 +227,8 @@ def scene_config_from_dict(doc: dict[str, Any], where: str = "scene") -> SceneCo
                     if k in c:
                         c[k] = tuple(float(x) for x in c[k])
                 d[crop] = CropConfig(**c)
+        if "gaps" in d:
+            d["gaps"] = tuple((int(g[0]), float(g[1]), float(g[2]), float(g[3])) for g in d["gaps"])
         if "looks" in d:
             d["looks"] = {k: MaterialLook(tuple(v["dark_rgb"]), tuple(v["light_rgb"]), float(v["tile_m"]),  # type: ignore[arg-type]
                                           float(v.get("tint", 0.0))) for k, v in d["looks"].items()}
@@ -659,9 +669,23 @@ def build_scene(world: World, config: SceneConfig | None = None, seed: int = 0) 
     g_u = plants_b[gi, 0] + r_plants.uniform(-0.3, 0.3, len(gi)) * bc.plant_spacing_m
     g_h = r_plants.uniform(crop.canopy_bottom_m, crop.canopy_top_m, len(gi))
     g_r = r_plants.uniform(*crop.gap_radius_m, len(gi))
-    g_v = S * world.plant_row[gi]
+    g_row = world.plant_row[gi]
+    g_clear = np.zeros(len(gi), bool)
+    if cfg.gaps:
+        # explicit gaps: owned by the plant nearest along their row; clear of whole leaves
+        ex = np.asarray(cfg.gaps, dtype=np.float64)
+        ex_row = ex[:, 0].astype(np.int64)
+        if np.any((ex_row < 0) | (ex_row >= bc.n_rows)):
+            raise ConfigError(f"scene.gaps: rows must be in 0..{bc.n_rows - 1}, got {sorted(set(ex_row.tolist()))}")
+        ex_plant = np.array([np.flatnonzero(world.plant_row == r)[np.argmin(np.abs(
+            plants_b[world.plant_row == r, 0] - u))] for r, u in zip(ex_row, ex[:, 1])], dtype=np.int64)
+        gi = np.concatenate([gi, ex_plant])
+        g_u, g_h, g_r = (np.concatenate([a, ex[:, k]]) for a, k in ((g_u, 1), (g_h, 2), (g_r, 3)))
+        g_row = np.concatenate([g_row, ex_row])
+        g_clear = np.concatenate([g_clear, np.ones(len(ex), bool)])
+    g_v = S * g_row
     truth.gap_centre = lift(np.column_stack([g_u, g_v]), g_h)
-    truth.gap_radius_m, truth.gap_plant, truth.gap_row = g_r, gi.astype(np.int64), world.plant_row[gi]
+    truth.gap_radius_m, truth.gap_plant, truth.gap_row = g_r, gi.astype(np.int64), g_row
 
     half_w = 0.5 * crop.canopy_thickness_m
     band = crop.canopy_top_m - crop.canopy_bottom_m
@@ -681,8 +705,9 @@ def build_scene(world: World, config: SceneConfig | None = None, seed: int = 0) 
     tangent_b = r_leaves.standard_normal((n_l, 3))
     # drop leaves inside a gap of their row (distance in the wall plane)
     keep = np.ones(n_l, bool)
-    for c_u, c_h, rad, row in zip(g_u, g_h, g_r, truth.gap_row):
-        keep &= ~((world.plant_row[owner] == row) & ((lu - c_u) ** 2 + (lh - c_h) ** 2 < rad**2))
+    for c_u, c_h, rad, row, clear in zip(g_u, g_h, g_r, truth.gap_row, g_clear):
+        reach = rad + 0.5 * length if clear else rad
+        keep &= ~((world.plant_row[owner] == row) & ((lu - c_u) ** 2 + (lh - c_h) ** 2 < reach**2))
     owner = owner[keep]
     lu, lv, lh, length, nrm_b, tangent_b = (x[keep] for x in (lu, lv, lh, length, nrm_b, tangent_b))
     centres = lift(np.column_stack([lu, lv]), lh)
