@@ -1,13 +1,20 @@
-"""Point clouds in and out: RGB-D frames to coloured points, PLY / PCD / LAS / LAZ files to Open3D.
+"""Point clouds in and out: RGB-D frames to coloured points, PLY / PCD / LAS / LAZ / xyz-text files to Open3D.
 
 Points cross module boundaries as ``(N,3)`` float64 arrays with ``(N,3)`` float64 colours in [0, 1]
 (:class:`Cloud`); an Open3D ``PointCloud`` is made only where an Open3D algorithm needs one
 (:meth:`Cloud.to_o3d`). Files are read once, checked where they enter (finite points, colours in
 range) and written atomically.
+
+Text clouds (``.csv``, ``.xyz``, ``.txt``) hold one point per line: ``x y z`` in metres, optionally
+followed by ``r g b`` (0-255 integers, or floats in [0, 1]), separated by commas or white space; one
+header line of column names is skipped. The PROTOLIDAR grapevine scan (header
+``V1_width_x,V2_height_y,V3_front_z``: x, y in millimetres in the scan plane, z in metres along the
+tractor path) is recognised by its header and read by :func:`read_protolidar_csv`.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,8 +28,13 @@ from slam.camera import CameraModel
 from slam.errors import DatasetError
 from slam.o3d import open3d
 
+logger = logging.getLogger(__name__)
 NDArrayF = npt.NDArray[np.float64]
-CLOUD_SUFFIXES = (".ply", ".pcd", ".las", ".laz")
+TEXT_SUFFIXES = (".csv", ".xyz", ".txt")
+CLOUD_SUFFIXES = (".ply", ".pcd", ".las", ".laz", *TEXT_SUFFIXES)
+PROTOLIDAR_HEADER = ("V1_width_x", "V2_height_y", "V3_front_z")
+PROTOLIDAR_NO_RETURN_M = 8.18
+"""SICK LMS-200 (mm mode) reports ranges of 8.183-8.191 m for 'no echo'; PROTOLIDAR keeps them as points."""
 
 
 @dataclass
@@ -39,10 +51,13 @@ class Cloud:
         return int(len(self.points))
 
     def select(self, mask_or_index: npt.NDArray[Any]) -> Cloud:
-        """The subset picked by a boolean mask or an index array."""
-        return Cloud(self.points[mask_or_index],
-                     None if self.colors is None else self.colors[mask_or_index],
-                     None if self.normals is None else self.normals[mask_or_index])
+        """The subset picked by a boolean mask or an index array (copies)."""
+        idx = np.asarray(mask_or_index)
+        if idx.dtype == np.bool_:
+            idx = np.flatnonzero(idx)  # take() with indices is ~10x faster than boolean indexing of (N,3)
+        return Cloud(self.points.take(idx, axis=0),
+                     None if self.colors is None else self.colors.take(idx, axis=0),
+                     None if self.normals is None else self.normals.take(idx, axis=0))
 
     def transformed(self, T_a_b: NDArrayF) -> Cloud:
         """This cloud (in frame b) expressed in frame a."""
@@ -104,7 +119,7 @@ def rgbd_to_cloud(rgb: npt.NDArray[np.uint8] | None, depth_m: npt.NDArray[np.flo
 
 
 def load_cloud(path: str | os.PathLike[str]) -> Cloud:
-    """Read a PLY, PCD, LAS or LAZ cloud (colours where the file has them; LAS 16-bit colour scaled).
+    """Read a PLY, PCD, LAS, LAZ or xyz-text cloud (colours where the file has them; LAS 16-bit colour scaled).
 
     Raises DatasetError for a missing file, an unknown suffix, an empty cloud or non-finite points."""
     p = Path(path)
@@ -129,6 +144,8 @@ def load_cloud(path: str | os.PathLike[str]) -> Cloud:
             if top > 0:
                 col = rgb / (65535.0 if top > 255 else 255.0)
         cloud = Cloud(pts, col)
+    elif suffix in TEXT_SUFFIXES:
+        cloud = read_text_cloud(p)
     else:
         pc = open3d().io.read_point_cloud(str(p))
         cloud = Cloud.from_o3d(pc)
@@ -150,3 +167,92 @@ def save_cloud(path: str | os.PathLike[str], cloud: Cloud) -> None:
     if not open3d().io.write_point_cloud(str(tmp), cloud.to_o3d(), write_ascii=False):
         raise OSError(f"{p}: open3d failed to write the cloud")
     os.replace(tmp, p)
+
+
+def _split(line: str) -> list[str]:
+    return line.replace(",", " ").split()
+
+
+def read_text_cloud(path: str | os.PathLike[str]) -> Cloud:
+    """Read an xyz text cloud (module docstring): ``x y z [r g b]`` per line, metres.
+
+    A PROTOLIDAR scan (recognised by its header) goes to :func:`read_protolidar_csv`. Raises
+    DatasetError naming the line for a row with the wrong number of columns or a non-number."""
+    p = Path(path)
+    try:
+        lines = p.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{p}: not a readable text point cloud ({e})") from None
+    first = next((k for k, ln in enumerate(lines) if ln.strip()), None)
+    if first is None:
+        raise DatasetError(f"{p}: the file holds no points")
+    header = _split(lines[first])
+    if tuple(header) == PROTOLIDAR_HEADER:
+        return read_protolidar_csv(p)
+    try:
+        [float(x) for x in header]
+        start = first
+    except ValueError:
+        start = first + 1  # a header line of column names
+    rows: list[list[float]] = []
+    ncol = None
+    for k in range(start, len(lines)):
+        parts = _split(lines[k])
+        if not parts:
+            continue
+        if ncol is None:
+            ncol = len(parts)
+            if ncol not in (3, 6):
+                raise DatasetError(f"{p} line {k + 1}: expected 3 columns (x y z) or 6 (x y z r g b), got {ncol}")
+        if len(parts) != ncol:
+            raise DatasetError(f"{p} line {k + 1}: expected {ncol} columns like the first row, got {len(parts)}")
+        try:
+            rows.append([float(x) for x in parts])
+        except ValueError:
+            raise DatasetError(f"{p} line {k + 1}: expected numbers, got {lines[k].strip()!r}") from None
+    if not rows:
+        raise DatasetError(f"{p}: the file holds no points")
+    a = np.asarray(rows, dtype=np.float64)
+    col = None
+    if a.shape[1] == 6:
+        col = a[:, 3:6]
+        if col.max() > 1.0:
+            col = col / 255.0
+        if col.min() < 0.0 or col.max() > 1.0:
+            raise DatasetError(f"{p}: colours must be 0-255 or 0-1, found {a[:, 3:6].min()}..{a[:, 3:6].max()}")
+    return Cloud(a[:, :3].copy(), col)
+
+
+def read_protolidar_csv(path: str | os.PathLike[str]) -> Cloud:
+    """Read the PROTOLIDAR grapevine scan ``LIDAR_data_xyz.csv`` into metres, no-echo returns dropped.
+
+    Columns (PROTOLIDAR ``LIDAR_data.Rd``): ``V1`` width and ``V2`` height in the scan plane, in
+    millimetres from the scanner (a SICK LMS-200); ``V3`` the position along the tractor path, in
+    metres. The frame is kept: x width, y height, z along the path; the scanner of scan line ``z`` sits
+    at ``(0, 0, z)``. Returns with a range of 8.18 m or more are the scanner's 'no echo' code, not
+    points, and are dropped (3492 of the 10108 rows of the shared file)."""
+    p = Path(path)
+    try:
+        lines = p.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{p}: not a readable PROTOLIDAR csv ({e})") from None
+    if not lines or tuple(_split(lines[0])) != PROTOLIDAR_HEADER:
+        raise DatasetError(f"{p} line 1: expected the header {','.join(PROTOLIDAR_HEADER)}")
+    rows: list[list[float]] = []
+    for k in range(1, len(lines)):
+        parts = _split(lines[k])
+        if not parts:
+            continue
+        if len(parts) != 3:
+            raise DatasetError(f"{p} line {k + 1}: expected 3 columns (V1, V2, V3), got {len(parts)}")
+        try:
+            rows.append([float(x) for x in parts])
+        except ValueError:
+            raise DatasetError(f"{p} line {k + 1}: expected numbers, got {lines[k].strip()!r}") from None
+    if not rows:
+        raise DatasetError(f"{p}: the file holds no points")
+    a = np.asarray(rows, dtype=np.float64)
+    pts = np.column_stack([a[:, 0] / 1000.0, a[:, 1] / 1000.0, a[:, 2]])
+    echo = np.hypot(pts[:, 0], pts[:, 1]) < PROTOLIDAR_NO_RETURN_M
+    logger.info("%s: %d of %d returns are the scanner's no-echo code and were dropped", p, int((~echo).sum()), len(pts))
+    return Cloud(pts[echo])
