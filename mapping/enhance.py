@@ -24,13 +24,14 @@ Steps 4-6 have two methods. ``open3d`` is the exact KD-tree algorithm (``remove_
 answers the same question on a hash grid of cells, an order of magnitude faster on a 33k-point
 frame (bench/enhance.py measures both), at the price of a cube-shaped neighbourhood:
 
-* radius: a point's neighbours are the points in the 3x3x3 block of cells of edge ``2 radius_m / 3``
-  around its cell (a cube of edge ``2 radius_m``, the diameter of the ball);
+* radius: a point's neighbours are the points in the 3x3x3 block of cells around its cell, the cells
+  of edge ``0.537 radius_m`` so that the block has the volume of the ball (the same expected count on
+  a uniform density; on a rendered frame both methods remove within a few % of the same points);
 * cluster: clusters are the 26-connected components of occupied cells of edge ``eps_m``. Two points
   closer than ``eps_m`` always lie in the same or adjacent cells, so a grid cluster is a union of
   single-linkage ``eps_m`` clusters: the grid never removes a point that single linkage keeps;
-* normals: the covariance of the points in the 3x3x3 block of cells of edge ``2 radius_m / 3`` around
-  the point's cell (points in one cell share a normal).
+* normals: the covariance of the points in that same block around the point's cell (points in one
+  cell share a normal; ``max_nn`` is not used).
 
 The defaults are for the 640x480 RGB-D side camera (f = 385 px) that sees a leaf wall at about 1 m
 (docs/mapping.md, "Enhancement", says why each value). A cloud from a file (world or sensor frame)
@@ -69,6 +70,9 @@ STEPS = ("invalid", "crop", "voxel", "radius", "cluster", "normals")
 # x/z = +-294.4/385 and y/z = +-220.8/385.
 _SIDE_X_OVER_Z = 294.4 / 385.0
 _SIDE_Y_OVER_Z = 220.8 / 385.0
+# Grid methods of radius and normals: cells of this many radii, so that the 3x3x3 block of cells has
+# the volume of the ball ((3 c)^3 = 4/3 pi r^3): the same expected count on a uniform density.
+_BALL_CELL = float((4.0 * np.pi / 3.0) ** (1.0 / 3.0) / 3.0)
 
 
 def _positive(step: str, name: str, value: float, unit: str) -> None:
@@ -169,7 +173,7 @@ class RadiusConfig:
     min_neighbors: int = 6
     """Fewest other points within ``radius_m`` for a point to be kept."""
     method: Literal["grid", "open3d"] = "grid"
-    """grid (hash-grid cube of edge 2 radius_m, fast) | open3d (exact ball, KD-tree)."""
+    """grid (hash-grid block of the ball's volume, fast) | open3d (exact ball, KD-tree)."""
 
     def __post_init__(self) -> None:
         _positive("radius", "radius_m", self.radius_m, "m")
@@ -417,16 +421,18 @@ def _grid(points: NDArrayF, cell_m: float) -> _Grid:
     key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
     cells, cell_of = np.unique(key, return_inverse=True)
     m = len(cells)
-    neighbors = np.empty((m, 27), dtype=np.int64)
+    # column 13 is the cell itself; the block is symmetric, so search the 13 offsets after it and
+    # fill the mirrored column (26 - j) of every cell found
+    neighbors = np.full((m, 27), m, dtype=np.int64)
+    neighbors[:, 13] = np.arange(m)
+    offsets = [(dx * dims[1] + dy) * dims[2] + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
     cells_ext = np.append(cells, -1)
-    j = 0
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            for dz in (-1, 0, 1):
-                want = cells + ((dx * dims[1] + dy) * dims[2] + dz)  # sorted, as cells: a cache-friendly search
-                pos = np.searchsorted(cells, want)
-                neighbors[:, j] = np.where(cells_ext[pos] == want, pos, m)
-                j += 1
+    for j in range(14, 27):
+        want = cells + offsets[j]  # sorted, as cells: a cache-friendly search
+        pos = np.searchsorted(cells, want)
+        found = np.flatnonzero(cells_ext[pos] == want)
+        neighbors[found, j] = pos[found]
+        neighbors[pos[found], 26 - j] = found
     return _Grid(cell_m, cell_of.reshape(-1).astype(np.int64), neighbors)
 
 
@@ -513,7 +519,7 @@ def _radius(w: _Work, cfg: RadiusConfig) -> None:
         _, index = w.cloud.to_o3d().remove_radius_outlier(nb_points=cfg.min_neighbors + 1, radius=cfg.radius_m)
         w.select(np.asarray(index, dtype=np.int64))
         return
-    w.grid = _grid(w.cloud.points, 2.0 * cfg.radius_m / 3.0)
+    w.grid = _grid(w.cloud.points, _BALL_CELL * cfg.radius_m)
     in_block = w.grid.block_sum(w.grid.point_counts())[:, 0]
     w.select(in_block[w.grid.cell_of] - 1 >= cfg.min_neighbors)
 
@@ -541,8 +547,39 @@ def _cluster(w: _Work, cfg: ClusterConfig) -> None:
 
 
 def _smallest_eigenvectors(cov: NDArrayF) -> NDArrayF:
-    """Unit eigenvectors (M,3) of the smallest eigenvalue of symmetric 3x3 matrices (M,3,3)."""
-    return np.asarray(np.linalg.eigh(cov)[1][:, :, 0])
+    """Unit eigenvectors (M,3) of the smallest eigenvalue of symmetric positive semi-definite 3x3
+    matrices (M,3,3).
+
+    Closed form (eigenvalues from the trigonometric solution of the characteristic cubic, O. K. Smith,
+    CACM 4(4) 1961; the eigenvector as the longest cross product of two rows of ``A - l I``), about
+    twice as fast as a batched ``numpy.linalg.eigh``; matrices where that cross product is ill-conditioned
+    (a repeated smallest eigenvalue: no points, a line) go to ``eigh``."""
+    a = cov
+    q = (a[:, 0, 0] + a[:, 1, 1] + a[:, 2, 2]) / 3.0
+    off = a[:, 0, 1] ** 2 + a[:, 0, 2] ** 2 + a[:, 1, 2] ** 2
+    d0, d1, d2 = a[:, 0, 0] - q, a[:, 1, 1] - q, a[:, 2, 2] - q
+    p = np.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * off) / 6.0)
+    ps = np.where(p > 0, p, 1.0)
+    b00, b11, b22 = d0 / ps, d1 / ps, d2 / ps
+    b01, b02, b12 = a[:, 0, 1] / ps, a[:, 0, 2] / ps, a[:, 1, 2] / ps
+    det_b = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    phi = np.arccos(np.clip(det_b / 2.0, -1.0, 1.0)) / 3.0
+    lam = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)  # the smallest of the three
+    r0 = np.column_stack([a[:, 0, 0] - lam, a[:, 0, 1], a[:, 0, 2]])
+    r1 = np.column_stack([a[:, 0, 1], a[:, 1, 1] - lam, a[:, 1, 2]])
+    r2 = np.column_stack([a[:, 0, 2], a[:, 1, 2], a[:, 2, 2] - lam])
+    cands = np.stack([np.cross(r0, r1), np.cross(r0, r2), np.cross(r1, r2)], axis=1)  # (M,3,3)
+    norms = np.einsum("mij,mij->mi", cands, cands)
+    best = np.argmax(norms, axis=1)
+    rows = np.arange(len(a))
+    vec = cands[rows, best]
+    n2 = norms[rows, best]
+    # ill-conditioned: the cross product is tiny against the matrix scale (p^2 squared)
+    bad = ~(n2 > 1e-12 * np.maximum(p, 1e-300) ** 4)
+    vec = vec / np.sqrt(np.where(bad, 1.0, n2))[:, None]
+    if np.any(bad):
+        vec[bad] = np.linalg.eigh(a[bad])[1][:, :, 0]
+    return np.asarray(vec)
 
 
 def _normals(w: _Work, cfg: NormalsConfig, viewpoint: NDArrayF) -> None:
@@ -553,7 +590,7 @@ def _normals(w: _Work, cfg: NormalsConfig, viewpoint: NDArrayF) -> None:
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.radius_m, max_nn=cfg.max_nn))
         normals = np.asarray(pc.normals, dtype=np.float64).copy()
     else:
-        cell = 2.0 * cfg.radius_m / 3.0
+        cell = _BALL_CELL * cfg.radius_m
         grid = w.grid if w.grid is not None and w.grid.cell_m == cell else _grid(p, cell)
         m = grid.n_cells
         q = p - p.mean(axis=0)  # centred: the second moments of a far-away cloud keep their digits
