@@ -384,37 +384,36 @@ class EnhanceReport:
 # --------------------------------------------------------------------------------------------------
 @dataclass
 class _Grid:
-    """Occupied cells of edge ``cell_m``: ``cell_of`` (N,) the cell of each point and ``neighbors``
-    (M,27) the cells of the 3x3x3 block around each cell (itself included; M = no cell).
+    """Occupied cells of edge ``cell_m``: ``cell_of`` (N,) the cell of each point and ``block`` the
+    (M,M) sparse 0/1 matrix of the 3x3x3 block around each cell (itself included).
 
     A grid stays valid for any subset of its points (select ``cell_of`` with them): a cell left empty
     just counts zero points, so the radius step's grid serves the normals step too."""
 
     cell_m: float
     cell_of: NDArrayI
-    neighbors: NDArrayI
+    block: Any
+    """scipy.sparse.csr_matrix (M,M)."""
 
     @property
     def n_cells(self) -> int:
-        return int(len(self.neighbors))
+        return int(self.block.shape[0])
 
     def select(self, index: npt.NDArray[Any]) -> _Grid:
-        return _Grid(self.cell_m, self.cell_of[index], self.neighbors)
+        return _Grid(self.cell_m, self.cell_of[index], self.block)
 
     def block_sum(self, per_cell: NDArrayF) -> NDArrayF:
-        """Sum of ``per_cell`` (M,K) over each cell's 3x3x3 block, (M,K)."""
-        padded = np.concatenate([per_cell, np.zeros((1, per_cell.shape[1]))])
-        out = np.zeros_like(per_cell)
-        for j in range(self.neighbors.shape[1]):  # 27 gathers beat one (M,27,K) gather: no big temporary
-            out += padded[self.neighbors[:, j]]
-        return out
+        """Sum of ``per_cell`` (M,) or (M,K) over each cell's 3x3x3 block (a sparse product)."""
+        return np.asarray(self.block @ per_cell)
 
     def point_counts(self) -> NDArrayF:
-        """Points per cell, (M,1) float."""
-        return np.bincount(self.cell_of, minlength=self.n_cells).astype(np.float64)[:, None]
+        """Points per cell, (M,) float."""
+        return np.bincount(self.cell_of, minlength=self.n_cells).astype(np.float64)
 
 
 def _grid(points: NDArrayF, cell_m: float) -> _Grid:
+    from scipy.sparse import csr_matrix
+
     ijk = np.floor(points / cell_m).astype(np.int64)
     ijk -= ijk.min(axis=0) - 1  # a free layer on every side: neighbour keys never wrap to another row
     dims = ijk.max(axis=0) + 2
@@ -422,8 +421,8 @@ def _grid(points: NDArrayF, cell_m: float) -> _Grid:
     cells, cell_of = np.unique(key, return_inverse=True)
     m = len(cells)
     # column 13 is the cell itself; the block is symmetric, so search the 13 offsets after it and
-    # fill the mirrored column (26 - j) of every cell found
-    neighbors = np.full((m, 27), m, dtype=np.int64)
+    # fill the mirrored column (26 - j) of every cell found. Offsets ascend, so each row's columns do.
+    neighbors = np.full((m, 27), -1, dtype=np.int64)
     neighbors[:, 13] = np.arange(m)
     offsets = [(dx * dims[1] + dy) * dims[2] + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
     cells_ext = np.append(cells, -1)
@@ -433,7 +432,10 @@ def _grid(points: NDArrayF, cell_m: float) -> _Grid:
         found = np.flatnonzero(cells_ext[pos] == want)
         neighbors[found, j] = pos[found]
         neighbors[pos[found], 26 - j] = found
-    return _Grid(cell_m, cell_of.reshape(-1).astype(np.int64), neighbors)
+    ok = neighbors >= 0
+    indptr = np.concatenate([[0], np.cumsum(ok.sum(axis=1))])
+    block = csr_matrix((np.ones(int(indptr[-1])), neighbors[ok], indptr), shape=(m, m))
+    return _Grid(cell_m, cell_of.reshape(-1).astype(np.int64), block)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -520,7 +522,7 @@ def _radius(w: _Work, cfg: RadiusConfig) -> None:
         w.select(np.asarray(index, dtype=np.int64))
         return
     w.grid = _grid(w.cloud.points, _BALL_CELL * cfg.radius_m)
-    in_block = w.grid.block_sum(w.grid.point_counts())[:, 0]
+    in_block = w.grid.block_sum(w.grid.point_counts())
     w.select(in_block[w.grid.cell_of] - 1 >= cfg.min_neighbors)
 
 
@@ -528,16 +530,10 @@ def _cluster(w: _Work, cfg: ClusterConfig) -> None:
     if cfg.method == "open3d":
         labels = np.asarray(w.cloud.to_o3d().cluster_dbscan(eps=cfg.eps_m, min_points=cfg.min_points), dtype=np.int64)
     else:
-        from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import connected_components
 
         grid = _grid(w.cloud.points, cfg.eps_m)
-        m = grid.n_cells
-        rows = np.repeat(np.arange(m), grid.neighbors.shape[1])
-        cols = grid.neighbors.reshape(-1)
-        ok = cols < m
-        graph = coo_matrix((np.ones(int(ok.sum()), dtype=np.int8), (rows[ok], cols[ok])), shape=(m, m))
-        _, cell_label = connected_components(graph, directed=False)
+        _, cell_label = connected_components(grid.block, directed=False)
         labels = cell_label.astype(np.int64)[grid.cell_of]
     keep = labels >= 0  # open3d's DBSCAN noise is -1
     if keep.any():
