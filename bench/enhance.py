@@ -6,7 +6,8 @@ frame, and the enhance total over every frame of the pass), the PROTOLIDAR grape
 three PCL test clouds (bunny, table_scene_mug_stereo_textured, office1). Per input and method: points
 in, points removed per step, points out, milliseconds per step and in total (median of ``--runs``
 runs after one warm-up run, which also pays open3d's import; ``cpu ms`` is the process CPU time of
-the whole call, all threads, which other load on the machine inflates less than wall time), then how far the two methods' outputs
+the whole call, all threads, which other load on the machine inflates less than wall time; ``min ms``
+the fastest run's wall time), then how far the two methods' outputs
 differ (points kept; angle between the normals of the points both keep). The baseline runs the
 same config with ``radius``, ``cluster`` and ``normals`` on ``method: open3d``.
 
@@ -75,6 +76,7 @@ def run(cloud: Cloud, cfg: EnhanceConfig, runs: int,
     ms = {s: 1e3 * float(np.median([r.seconds[s] for r in reps])) for s in STEPS}
     ms["total"] = 1e3 * float(np.median([sum(r.seconds.values()) for r in reps]))
     ms["cpu"] = 1e3 * float(np.median(cpu))
+    ms["min"] = 1e3 * float(np.min([sum(r.seconds.values()) for r in reps]))
     return out, reps[-1], ms
 
 
@@ -96,11 +98,11 @@ def agreement(a: Cloud, b: Cloud) -> dict[str, float]:
 def table(name: str, note: str, rows: list[tuple[str, EnhanceReport, dict[str, float]]]) -> None:
     print(f"\n== {name}: {note}")
     head = f"{'method':<16} {'in':>7} " + " ".join(f"{'-' + SHORT[s]:>7}" for s in STEPS) + f" {'out':>7} |"
-    head += " ".join(f"{SHORT[s] + ' ms':>9}" for s in STEPS) + f" {'total ms':>9} {'cpu ms':>7}"
+    head += " ".join(f"{SHORT[s] + ' ms':>9}" for s in STEPS) + f" {'total ms':>9} {'cpu ms':>7} {'min ms':>7}"
     print(head)
     for label, rep, ms in rows:
         line = f"{label:<16} {rep.n_in:>7} " + " ".join(f"{rep.removed[s]:>7}" for s in STEPS) + f" {rep.n_out:>7} |"
-        line += " ".join(f"{ms[s]:>9.1f}" for s in STEPS) + f" {ms['total']:>9.1f} {ms['cpu']:>7.1f}"
+        line += " ".join(f"{ms[s]:>9.1f}" for s in STEPS) + f" {ms['total']:>9.1f} {ms['cpu']:>7.1f} {ms['min']:>7.1f}"
         print(line)
 
 

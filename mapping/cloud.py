@@ -107,14 +107,19 @@ def rgbd_to_cloud(rgb: npt.NDArray[np.uint8] | None, depth_m: npt.NDArray[np.flo
         raise DatasetError(f"depth image is {d.shape}, the camera is {camera.height}x{camera.width}")
     if rgb is not None and rgb.shape[:2] != d.shape:
         raise DatasetError(f"colour image {rgb.shape[:2]} and depth image {d.shape} differ in size")
-    v, u = np.mgrid[0:d.shape[0]:stride, 0:d.shape[1]:stride]
-    z = d[::stride, ::stride].astype(np.float64)
-    ok = np.isfinite(z) & (z >= depth_min_m) & (z <= depth_max_m)
-    z, u, v = z[ok], u[ok], v[ok]
-    pts = np.column_stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z])
+    zs = d[::stride, ::stride]
+    ok = np.isfinite(zs) & (zs >= depth_min_m) & (zs <= depth_max_m)
+    # flat indices of the valid pixels, then take(): no (H,W) index grids, no boolean indexing of (N,3)
+    idx = np.flatnonzero(ok)
+    row, col_ = np.divmod(idx, zs.shape[1])
+    z = zs.reshape(-1).take(idx).astype(np.float64)
+    pts = np.empty((len(idx), 3))
+    pts[:, 0] = (col_ * stride - camera.cx) * (z / camera.fx)
+    pts[:, 1] = (row * stride - camera.cy) * (z / camera.fy)
+    pts[:, 2] = z
     col = None
     if rgb is not None:
-        col = rgb[::stride, ::stride][ok].astype(np.float64) / 255.0
+        col = np.ascontiguousarray(rgb[::stride, ::stride]).reshape(-1, 3).take(idx, axis=0) * (1.0 / 255.0)
     return Cloud(pts, col)
 
 
