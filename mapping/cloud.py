@@ -119,7 +119,7 @@ def rgbd_to_cloud(rgb: npt.NDArray[np.uint8] | None, depth_m: npt.NDArray[np.flo
     pts[:, 2] = z
     col = None
     if rgb is not None:
-        col = np.ascontiguousarray(rgb[::stride, ::stride]).reshape(-1, 3).take(idx, axis=0) * (1.0 / 255.0)
+        col = np.ascontiguousarray(rgb[::stride, ::stride]).reshape(-1, 3).take(idx, axis=0) * np.float64(1.0 / 255.0)
     return Cloud(pts, col)
 
 
