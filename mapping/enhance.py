@@ -21,8 +21,8 @@ The steps, in the order they run (each switchable, each reporting the points it 
 
 Steps 4-6 have two methods. ``open3d`` is the exact KD-tree algorithm (``remove_radius_outlier``,
 ``cluster_dbscan``, ``estimate_normals`` with a hybrid radius / max-nn search). ``grid`` (the default)
-answers the same question on a hash grid of cells, an order of magnitude faster on a 33k-point
-frame (bench/enhance.py measures both), at the price of a cube-shaped neighbourhood:
+answers the same question on a hash grid of cells in about a fifth of the CPU time on a rendered
+side frame (bench/enhance.py measures both), at the price of a cube-shaped neighbourhood:
 
 * radius: a point's neighbours are the points in the 3x3x3 block of cells around its cell, the cells
   of edge ``0.537 radius_m`` so that the block has the volume of the ball (the same expected count on
