@@ -256,7 +256,7 @@ class EnhanceConfig:
     def file_cloud(**steps: Any) -> EnhanceConfig:
         """The defaults for a cloud read from a file (world / sensor frame): no camera crop.
 
-        ``steps`` replace whole steps, e.g. ``file_cloud(crop=CropConfig.none() ...)``."""
+        ``steps`` replace whole steps, e.g. ``file_cloud(voxel=VoxelConfig(size_m=0.02))``."""
         return EnhanceConfig(**{"crop": CropConfig.none(), **steps})
 
 
@@ -369,7 +369,8 @@ class EnhanceReport:
     n_in: int
     n_out: int
     removed: dict[str, int]
-    """Points removed per step (keys :data:`STEPS`; 0 for a disabled step and for ``normals``)."""
+    """Points removed per step (keys :data:`STEPS`; for ``voxel`` the points merged away, points in
+    minus voxels out; 0 for a disabled step and for ``normals``)."""
     seconds: dict[str, float]
     """Wall time per step, seconds (0 for a disabled step)."""
 

@@ -148,6 +148,22 @@ def test_normals_face_the_viewpoint(method: str) -> None:
     assert np.allclose(np.linalg.norm(out.normals, axis=1), 1.0)
 
 
+def test_closed_form_smallest_eigenvector_matches_eigh() -> None:
+    from mapping.enhance import _smallest_eigenvectors
+
+    rng = np.random.default_rng(7)
+    x = rng.normal(size=(2000, 12, 3)) * (1.0, 0.3, 0.01)  # flat, elongated neighbourhoods
+    x = x @ np.linalg.qr(rng.normal(size=(2000, 3, 3)))[0]
+    cov = np.einsum("mki,mkj->mij", x, x) / 12
+    degenerate = np.array([np.zeros((3, 3)), np.diag([1.0, 0.0, 0.0]), np.eye(3), np.diag([2.0, 2.0, 1.0])])
+    cov = np.concatenate([cov, degenerate])
+    vec = _smallest_eigenvectors(cov)
+    lam = np.linalg.eigvalsh(cov)[:, 0]
+    assert np.allclose(np.linalg.norm(vec, axis=1), 1.0)
+    assert np.allclose(np.einsum("mij,mj->mi", cov, vec), lam[:, None] * vec, atol=1e-12)
+    assert np.allclose(np.abs(vec[-1]), (0, 0, 1))
+
+
 def test_disabled_steps_remove_nothing() -> None:
     rng = np.random.default_rng(4)
     pts = np.concatenate([plane(), rng.uniform(-2, 2, (200, 3)), [[np.nan, 0, 1], [0, 0, 0]]])
