@@ -9,15 +9,17 @@ Pipeline (:func:`reconstruct`):
    cameras that saw each voxel (the voxel mean of its points' directions to their camera).
 2. ``mesh``: :func:`mesh_cloud`. Ball pivoting (BPA, Bernardini et al. 1999) with radii that are
    multiples of the measured point spacing (mean nearest-neighbour distance), then an alpha shape
-   (Edelsbrunner and Muecke 1994; qhull Delaunay) with alpha a multiple of the spacing; an alpha
-   triangle is kept only where the BPA mesh has a hole (its centroid farther than
-   ``cover_factor * spacing`` from every BPA triangle), turned to face the same way as its points'
-   normals. Fusion choice (``fusion``): ``map`` meshes the voxelized map of the whole pass once;
+   (Edelsbrunner and Muecke 1994; qhull Delaunay) with alpha a multiple of the spacing, computed over
+   the points by the BPA mesh's holes (boundary loops of at most ``hole_max_edges`` edges; points BPA
+   left out); an alpha triangle is kept only where the BPA mesh has a hole (its centroid farther than
+   ``cover_factor * spacing`` from every BPA triangle) and where it lies in the surface its corners'
+   normals describe (within ``alpha_normal_deg``: no bridges between two leaves), turned to face the
+   way its points' normals do. Fusion choice (``fusion``): ``map`` meshes the voxelized map of the whole pass once;
    ``keyframes`` meshes every ``keyframe_every``-th frame's own cloud and keeps only the triangles
    that are not yet covered (the paper's per-frame meshing without the ~25x redundancy of
    concatenating every frame's mesh). bench/reconstruct.py measures both; ``map`` is the default.
-3. ``texture``: every vertex is projected into the keyframes through the intrinsics; a keyframe
-   lends its colour only if the vertex's depth in that camera matches the frame's depth image at
+3. ``texture``: every vertex is projected into the frames (every ``colour_every``-th) through the
+   intrinsics; a frame lends its colour only if the vertex's depth in that camera matches the frame's depth image at
    that pixel within ``depth_tol_m + depth_tol_rel * depth`` (occlusion test: a leaf in front of the
    post hides the post in that frame) and the surface faces the camera within
    ``max_view_angle_deg``; views are weighted by ``cos(angle) / distance^2``. Each triangle is also
@@ -89,8 +91,14 @@ class ReconstructConfig:
     alpha_factor: float = 3.0
     """Alpha-shape alpha as a multiple of the measured point spacing (0: no alpha shape)."""
     alpha_scope: AlphaScope = "holes"
-    """Points the alpha shape is computed over: ``holes`` (those within 2 alpha of a BPA hole rim or of a point
-    BPA left out: the only places its triangles can be kept) or ``all``."""
+    """Points the alpha shape is computed over: ``holes`` (those within alpha of a BPA hole's rim or of a point
+    BPA left out: where its triangles are wanted) or ``all``."""
+    alpha_max_points: int = 40000
+    """No alpha shape when more points than this lie by the holes (its cost bound: qhull's Delaunay takes about
+    1 s per 10^4 points), counted as ``too_many_hole_points`` (count)."""
+    hole_max_edges: int = 40
+    """A BPA boundary loop of at most this many edges is a hole to fill; a longer one is a surface's outline
+    (a leaf's edge), where an alpha shape would bridge to the next surface (edges)."""
     alpha_normal_deg: float = 30.0
     """Largest angle between a kept alpha triangle's normal and its corners' mean normal, degrees."""
     cover_factor: float = 1.0
@@ -100,6 +108,9 @@ class ReconstructConfig:
     """Fewest points meshed; fewer give an empty mesh (count)."""
     keyframe_every: int = 5
     """Every n-th frame is a keyframe: texture source and, for ``keyframes`` fusion, meshed (frames)."""
+    colour_every: int = 1
+    """Every n-th frame lends its colour to the vertices (all of them by default: ~25 views of each point
+    average the sensor noise out); textures come from the keyframes only (frames)."""
     occlusion_test: bool = True
     """A frame colours a vertex only where the vertex's depth matches the frame's depth image."""
     depth_tol_m: float = 0.02
@@ -109,7 +120,7 @@ class ReconstructConfig:
     max_view_angle_deg: float = 80.0
     """Largest angle between a vertex normal and the ray to a camera that still takes its colour, degrees."""
     blend: Blend = "weighted"
-    """Vertex colour: ``weighted`` mean over the keyframes that see it, or the ``best`` one only."""
+    """Vertex colour: ``weighted`` mean over the colour frames that see it, or the ``best``-weighted one only."""
     jpeg_quality: int = 90
     """JPEG quality of the keyframe textures in mesh.glb (1-100)."""
 
@@ -121,7 +132,7 @@ class ReconstructConfig:
             raise ConfigError(f"{where}: alpha_scope must be holes|all, got {self.alpha_scope!r}")
         if self.blend not in ("weighted", "best"):
             raise ConfigError(f"{where}: blend must be weighted|best, got {self.blend!r}")
-        for name in ("stride", "normal_knn", "keyframe_every"):
+        for name in ("stride", "normal_knn", "keyframe_every", "colour_every", "hole_max_edges", "alpha_max_points"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ConfigError(f"{where}: {name} must be an integer >= 1, got {v!r}")
@@ -261,9 +272,13 @@ def mesh_cloud(cloud: Cloud, config: ReconstructConfig | None = None,
     elif degenerate == "coplanar":
         stats["alpha_reason"] = "coplanar"  # qhull's 3-D Delaunay has no tetrahedra on a plane
     else:
-        sub = _alpha_support(pts, bpa_tri, 2.0 * alpha) if cfg.alpha_scope == "holes" else np.arange(len(pts))
+        sub = _alpha_support(pts, bpa_tri, alpha, cfg.hole_max_edges) if cfg.alpha_scope == "holes" else np.arange(len(pts))
         stats["alpha_points"] = int(len(sub))
-        if len(sub) < 5 or _degeneracy(pts[sub]) is not None:
+        if len(sub) > cfg.alpha_max_points:
+            # holes everywhere (e.g. a map doubled by inconsistent poses): qhull's 3-D Delaunay costs about a
+            # second per 10^4 points on one core (bench/reconstruct.py); counted, not run
+            stats["alpha_reason"] = "too_many_hole_points"
+        elif len(sub) < 5 or _degeneracy(pts[sub]) is not None:
             stats["alpha_reason"] = "no_holes" if len(sub) == 0 else "hole_points_degenerate"
         else:
             try:
@@ -311,27 +326,32 @@ def mesh_cloud(cloud: Cloud, config: ReconstructConfig | None = None,
     return mesh, stats
 
 
-def _boundary_vertices(tris: NDArrayI) -> NDArrayI:
-    """Vertices on an edge that only one triangle uses (hole rims and the outer border)."""
-    e = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
-    e.sort(axis=1)
-    key = e[:, 0] * (int(tris.max()) + 1) + e[:, 1]
-    uniq, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-    return np.unique(e[cnt[inv] == 1])
-
-
-def _alpha_support(pts: NDArrayF, bpa_tri: NDArrayI, radius: float) -> NDArrayI:
-    """Points within ``radius`` of a BPA hole: of a boundary vertex or of a point BPA left out."""
+def _alpha_support(pts: NDArrayF, bpa_tri: NDArrayI, radius: float, max_edges: int) -> NDArrayI:
+    """Points within ``radius`` of a BPA hole: a boundary loop of at most ``max_edges`` edges (a hole,
+    not a leaf's outline), or a point BPA left out."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
     if len(bpa_tri) == 0:
         return np.arange(len(pts))
     used = np.zeros(len(pts), bool)
     used[bpa_tri.ravel()] = True
-    seeds = np.union1d(_boundary_vertices(bpa_tri), np.flatnonzero(~used))
-    if len(seeds) == 0:
+    e = np.sort(np.concatenate([bpa_tri[:, [0, 1]], bpa_tri[:, [1, 2]], bpa_tri[:, [2, 0]]]), axis=1)
+    key = e[:, 0] * len(pts) + e[:, 1]
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    b = e[cnt[inv] == 1]
+    seeds = [np.flatnonzero(~used)]
+    if len(b):
+        g = coo_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(len(pts), len(pts)))
+        _, lab = connected_components(g, directed=False)
+        loop_edges = np.bincount(lab[b[:, 0]], minlength=int(lab.max()) + 1)
+        small = loop_edges[lab[b[:, 0]]] <= max_edges
+        seeds.append(np.unique(b[small]))
+    s = np.unique(np.concatenate(seeds))
+    if len(s) == 0:
         return np.zeros(0, np.int64)
-    d = cKDTree(pts[seeds]).query(pts, k=1, distance_upper_bound=radius)[0]
+    d = cKDTree(pts[s]).query(pts, k=1, distance_upper_bound=radius)[0]
     return np.flatnonzero(np.isfinite(d))
 
 
@@ -409,19 +429,19 @@ class TexturedMesh:
 
 
 @dataclass
-class _Views:
-    """Per vertex and keyframe: whether the keyframe sees the vertex, its weight, colour and pixel."""
+class _View:
+    """The vertices one frame sees: indices, weights, colours and texture coordinates."""
 
-    seen: npt.NDArray[np.bool_]
-    """(K,V)"""
+    idx: NDArrayI
+    """(n,) vertices that pass the image, viewing-angle and (if on) occlusion tests."""
     weight: npt.NDArray[np.float32]
-    """(K,V) cos(view angle) / distance^2, 0 where not seen."""
+    """(n,) cos(view angle) / distance^2."""
     color: npt.NDArray[np.float32]
-    """(K,V,3) bilinear colour in [0, 1]."""
+    """(n,3) bilinear colour in [0, 1]."""
     uv: npt.NDArray[np.float32]
-    """(K,V,2) texture coordinates."""
+    """(n,2) texture coordinates."""
     occluded: int
-    """Views that passed every test but the depth (occlusion) test."""
+    """Vertices that passed every test but the depth (occlusion) test."""
 
 
 def _bilinear(img: NDArrayU8, u: NDArrayF, v: NDArrayF) -> npt.NDArray[np.float32]:
@@ -433,54 +453,51 @@ def _bilinear(img: NDArrayU8, u: NDArrayF, v: NDArrayF) -> npt.NDArray[np.float3
     v0 = np.minimum(np.floor(v).astype(np.int64), h - 2)
     fu = (u - u0).astype(np.float32)[:, None]
     fv = (v - v0).astype(np.float32)[:, None]
-    f = img.astype(np.float32)
-    c = (f[v0, u0] * (1 - fu) * (1 - fv) + f[v0, u0 + 1] * fu * (1 - fv)
-         + f[v0 + 1, u0] * (1 - fu) * fv + f[v0 + 1, u0 + 1] * fu * fv)
+    c = (img[v0, u0] * ((1 - fu) * (1 - fv)) + img[v0, u0 + 1] * (fu * (1 - fv))
+         + img[v0 + 1, u0] * ((1 - fu) * fv) + img[v0 + 1, u0 + 1] * (fu * fv))
     return np.asarray(c / np.float32(255.0), dtype=np.float32)
 
 
-def _project_views(vertices: NDArrayF, normals: NDArrayF | None, frames: list[PosedRgbd], T_world_cam: NDArrayF,
-                   keys: list[int], cfg: ReconstructConfig) -> _Views:
-    """Project every vertex into each keyframe with the depth (occlusion) and viewing-angle tests."""
-    K, V = len(keys), len(vertices)
-    seen = np.zeros((K, V), bool)
-    weight = np.zeros((K, V), np.float32)
-    color = np.zeros((K, V, 3), np.float32)
-    uv = np.zeros((K, V, 2), np.float32)
-    cos_min = math.cos(math.radians(cfg.max_view_angle_deg))
+def _project_view(vertices: NDArrayF, normals: NDArrayF | None, f: PosedRgbd, T_world_cam: NDArrayF,
+                  cfg: ReconstructConfig) -> _View:
+    """Project every vertex into one frame with the depth (occlusion) and viewing-angle tests."""
+    cam = f.camera
+    T_cam_world = se3.inv(T_world_cam)
+    p = vertices @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    z = p[:, 2]
+    front = z > cfg.depth_min_m
+    zs = np.where(front, z, 1.0)
+    u = cam.fx * p[:, 0] / zs + cam.cx
+    v = cam.fy * p[:, 1] / zs + cam.cy
+    ok = front & (u >= -0.5) & (u < cam.width - 0.5) & (v >= -0.5) & (v < cam.height - 0.5)
+    idx = np.flatnonzero(ok)
+    to_cam = T_world_cam[:3, 3] - vertices[idx]
+    dist = np.linalg.norm(to_cam, axis=1)
+    if normals is not None:
+        cos = np.einsum("ij,ij->i", normals[idx], to_cam) / np.maximum(dist, 1e-12)
+        keep = cos >= math.cos(math.radians(cfg.max_view_angle_deg))
+    else:
+        cos = np.ones(len(idx))
+        keep = np.ones(len(idx), bool)
     occluded = 0
-    for row, k in enumerate(keys):
-        f = frames[k]
-        cam = f.camera
-        T_cam_world = se3.inv(T_world_cam[k])
-        p = vertices @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-        z = p[:, 2]
-        front = z > cfg.depth_min_m
-        zs = np.where(front, z, 1.0)
-        u = cam.fx * p[:, 0] / zs + cam.cx
-        v = cam.fy * p[:, 1] / zs + cam.cy
-        ok = front & (u >= -0.5) & (u < cam.width - 0.5) & (v >= -0.5) & (v < cam.height - 0.5)
-        ui = np.clip(np.rint(u).astype(np.int64), 0, cam.width - 1)
-        vi = np.clip(np.rint(v).astype(np.int64), 0, cam.height - 1)
-        to_cam = T_world_cam[k][:3, 3] - vertices
-        dist = np.linalg.norm(to_cam, axis=1)
-        if normals is not None:
-            cos = np.einsum("ij,ij->i", normals, to_cam) / np.maximum(dist, 1e-12)
-            ok &= cos >= cos_min
-        else:
-            cos = np.ones(V)
-        if cfg.occlusion_test:
-            d = f.depth_m[vi, ui].astype(np.float64)
-            depth_ok = (d > 0) & (np.abs(z - d) <= cfg.depth_tol_m + cfg.depth_tol_rel * z)
-            occluded += int(np.count_nonzero(ok & ~depth_ok))
-            ok &= depth_ok
-        idx = np.flatnonzero(ok)
-        seen[row, idx] = True
-        weight[row, idx] = (np.clip(cos[idx], 1e-3, 1.0) / np.maximum(dist[idx], 1e-3) ** 2).astype(np.float32)
-        color[row, idx] = _bilinear(f.rgb, u[idx], v[idx])
-        uv[row, idx, 0] = ((u[idx] + 0.5) / cam.width).astype(np.float32)
-        uv[row, idx, 1] = ((v[idx] + 0.5) / cam.height).astype(np.float32)
-    return _Views(seen, weight, color, uv, occluded)
+    if cfg.occlusion_test:
+        ui = np.clip(np.rint(u[idx]).astype(np.int64), 0, cam.width - 1)
+        vi = np.clip(np.rint(v[idx]).astype(np.int64), 0, cam.height - 1)
+        d = f.depth_m[vi, ui].astype(np.float64)
+        zi = z[idx]
+        depth_ok = (d > 0) & (np.abs(zi - d) <= cfg.depth_tol_m + cfg.depth_tol_rel * zi)
+        occluded = int(np.count_nonzero(keep & ~depth_ok))
+        keep &= depth_ok
+    idx, cos, dist = idx[keep], cos[keep], dist[keep]
+    weight = (np.clip(cos, 1e-3, 1.0) / np.maximum(dist, 1e-3) ** 2).astype(np.float32)
+    uu, vv = u[idx], v[idx]
+    uv = np.column_stack([(uu + 0.5) / cam.width, (vv + 0.5) / cam.height]).astype(np.float32)
+    return _View(idx, weight, _bilinear(f.rgb, uu, vv), uv, occluded)
+
+
+def _frame_keys(n: int, every: int) -> list[int]:
+    """Every ``every``-th of ``n`` frames, and the last."""
+    return sorted(set(range(0, n, every)) | ({n - 1} if n else set()))
 
 
 def texture_mesh(vertices: NDArrayF, triangles: NDArrayI, normals: NDArrayF | None, fallback_colors: NDArrayF | None,
@@ -488,34 +505,54 @@ def texture_mesh(vertices: NDArrayF, triangles: NDArrayI, normals: NDArrayF | No
                  keys: list[int] | None = None) -> tuple[TexturedMesh, dict[str, Any]]:
     """Vertex colours and per-keyframe texture primitives of a world mesh (see the module docstring).
 
-    ``keys``: the frame indices used (default every ``keyframe_every``-th, and the last). A vertex no
-    keyframe sees keeps its ``fallback_colors`` (V,3) (the map's colour; mid-gray without). Stats:
-    ``keyframes``, ``vertices_seen``/``vertices_unseen``, ``views_per_vertex``, ``occluded_views``
-    (views the depth test rejected), ``textured_triangles``, ``untextured_triangles``, ``primitives``.
+    Vertex colours blend every ``colour_every``-th frame; textures come from ``keys`` (default every
+    ``keyframe_every``-th frame and the last). A vertex no frame sees keeps its ``fallback_colors``
+    (V,3) (the map's colour; mid-gray without). Stats: ``keyframes``, ``colour_frames``,
+    ``vertices_seen``/``vertices_unseen``, ``views_per_vertex``, ``occluded_views`` (views the depth
+    test turned away), ``textured_triangles``, ``untextured_triangles``, ``primitives``.
     """
     cfg = config or ReconstructConfig()
     V = len(vertices)
     if keys is None:
-        keys = sorted(set(range(0, len(frames), cfg.keyframe_every)) | ({len(frames) - 1} if frames else set()))
-    views = _project_views(vertices, normals, frames, T_world_cam, keys, cfg)
-    any_seen = views.seen.any(axis=0) if len(keys) else np.zeros(V, bool)
+        keys = _frame_keys(len(frames), cfg.keyframe_every)
+    colour_keys = set(_frame_keys(len(frames), cfg.colour_every))
+    key_row = {k: i for i, k in enumerate(keys)}
+    wsum = np.zeros(V, np.float64)
+    csum = np.zeros((V, 3), np.float64)
+    best_w = np.zeros(V, np.float32)
+    best_c = np.zeros((V, 3), np.float32)
+    n_views = np.zeros(V, np.int64)
+    tex_w = np.zeros((len(keys), V), np.float32)
+    tex_uv = np.zeros((len(keys), V, 2), np.float32)
+    occluded = 0
+    for k in sorted(colour_keys | set(keys)):
+        view = _project_view(vertices, normals, frames[k], T_world_cam[k], cfg)
+        if k in colour_keys:
+            occluded += view.occluded
+            i = view.idx
+            n_views[i] += 1
+            wsum[i] += view.weight
+            csum[i] += view.weight[:, None] * view.color
+            better = view.weight > best_w[i]
+            best_w[i[better]] = view.weight[better]
+            best_c[i[better]] = view.color[better]
+        if k in key_row:
+            tex_w[key_row[k], view.idx] = view.weight
+            tex_uv[key_row[k], view.idx] = view.uv
+    any_seen = n_views > 0
     if fallback_colors is not None and len(fallback_colors) == V:
         colors = np.asarray(fallback_colors, dtype=np.float64).copy()
     else:
         colors = np.full((V, 3), 0.5)
-    if len(keys) and V:
-        if cfg.blend == "best":
-            best = np.argmax(views.weight, axis=0)
-            c = views.color[best, np.arange(V)]
-        else:
-            wsum = views.weight.sum(axis=0)
-            c = np.einsum("kv,kvc->vc", views.weight, views.color) / np.maximum(wsum, 1e-12)[:, None]
-        colors[any_seen] = c[any_seen]
+    if cfg.blend == "best":
+        colors[any_seen] = best_c[any_seen]
+    else:
+        colors[any_seen] = csum[any_seen] / wsum[any_seen, None]
     # one keyframe per triangle: the one that sees all three corners with the largest smallest weight
     prims: list[TexturePrimitive] = []
     untextured = np.arange(len(triangles), dtype=np.int64)
     if len(keys) and len(triangles):
-        tri_w = views.weight[:, triangles].min(axis=2)  # (K,T); 0 where a corner is not seen
+        tri_w = tex_w[:, triangles].min(axis=2)  # (K,T); 0 where a corner is not seen
         best_k = np.argmax(tri_w, axis=0)
         has = tri_w[best_k, np.arange(len(triangles))] > 0
         untextured = np.flatnonzero(~has)
@@ -524,13 +561,13 @@ def texture_mesh(vertices: NDArrayF, triangles: NDArrayI, normals: NDArrayF | No
             if len(sel) == 0:
                 continue
             vids = np.unique(triangles[sel])
-            prims.append(TexturePrimitive(k, frames[k].stamp, frames[k].rgb, sel, vids, views.uv[row, vids]))
+            prims.append(TexturePrimitive(k, frames[k].stamp, frames[k].rgb, sel, vids, tex_uv[row, vids]))
     mesh = TexturedMesh(np.asarray(vertices, dtype=np.float64), np.asarray(triangles, dtype=np.int64),
                         np.clip(colors, 0.0, 1.0), normals, prims, untextured)
-    n_views = views.seen.sum(axis=0)
-    stats = {"keyframes": len(keys), "vertices_seen": int(any_seen.sum()), "vertices_unseen": int(V - any_seen.sum()),
+    stats = {"keyframes": len(keys), "colour_frames": len(colour_keys), "vertices_seen": int(any_seen.sum()),
+             "vertices_unseen": int(V - any_seen.sum()),
              "views_per_vertex": float(n_views[any_seen].mean()) if any_seen.any() else 0.0,
-             "occluded_views": views.occluded, "textured_triangles": int(len(triangles) - len(untextured)),
+             "occluded_views": occluded, "textured_triangles": int(len(triangles) - len(untextured)),
              "untextured_triangles": int(len(untextured)), "primitives": len(prims)}
     return mesh, stats
 
@@ -644,7 +681,7 @@ def reconstruct(frames: list[PosedRgbd], T_world_cam: NDArrayF, config: Reconstr
     T = _check_poses(frames, T_world_cam)
     seconds: dict[str, float] = {}
     stats: dict[str, Any] = {"fusion": cfg.fusion, "frames": len(frames), "seconds": seconds, "reason": None}
-    keys = sorted(set(range(0, len(frames), cfg.keyframe_every)) | ({len(frames) - 1} if frames else set()))
+    keys = _frame_keys(len(frames), cfg.keyframe_every)
     t0 = time.perf_counter()
     if map_cloud is None:
         map_cloud = fuse_frames(frames, T, cfg)

@@ -58,6 +58,10 @@ def test_noisy_plane_bpa_and_alpha() -> None:
     assert st["alpha_kept"] > 0
     assert bpa_only.get_surface_area() < mesh.get_surface_area() < 1.0
     assert mesh.get_surface_area() > 0.85
+    # the alpha shape's cost bound: skipped and counted, the BPA mesh stays
+    capped, st_c = rec.mesh_cloud(c, rec.ReconstructConfig(alpha_max_points=10))
+    assert st_c["alpha_reason"] == "too_many_hole_points" and st_c["reason"] is None
+    assert len(capped.triangles) == st_c["bpa_triangles"] > 0
 
 
 def test_exact_plane_meshes_with_bpa_and_counts_the_skipped_alpha_shape() -> None:
