@@ -44,7 +44,7 @@ from eval.row_capture import CaptureConfig, capture_row  # noqa: E402
 from eval.scene import Scene, build_scene, scene_config_from_dict  # noqa: E402
 from eval.world import block_config_from_dict, build_world  # noqa: E402
 from mapping import reconstruct as rec  # noqa: E402
-from mapping.cloud import Cloud, load_cloud, read_protolidar_csv  # noqa: E402
+from mapping.cloud import Cloud, load_cloud, read_protolidar_csv, rgbd_to_cloud  # noqa: E402
 from mapping.frames import PosedRgbd, posed_rgbd  # noqa: E402
 from slam.camera import CameraModel  # noqa: E402
 from slam.datasets import RunFolder  # noqa: E402
@@ -204,6 +204,25 @@ def naive_per_frame(frames: list[PosedRgbd], T: np.ndarray, cfg: rec.Reconstruct
     return np.concatenate(vs), np.concatenate(ts), time.perf_counter() - t
 
 
+def enhanced_map(frames: list[PosedRgbd], T: np.ndarray, cfg: rec.ReconstructConfig) -> tuple[Cloud, float]:
+    """The map from ``mapping.enhance`` (its defaults) on every frame's cloud, in the camera frame, then
+    moved to the world and voxel-fused at ``cfg.voxel_m`` (normals averaged: each frame turned its own to its
+    camera). Returns the map and its seconds."""
+    from mapping.enhance import enhance
+
+    t = time.perf_counter()
+    clouds = []
+    for k, f in enumerate(frames):
+        c = rgbd_to_cloud(f.rgb, f.depth_m, f.camera, cfg.depth_min_m, cfg.depth_max_m, cfg.stride)
+        e, _ = enhance(c)
+        clouds.append(e.transformed(T[k]))
+    pc = Cloud.concat(clouds).to_o3d().voxel_down_sample(cfg.voxel_m)
+    m = Cloud.from_o3d(pc)
+    assert m.normals is not None
+    m.normals = m.normals / np.maximum(np.linalg.norm(m.normals, axis=1), 1e-12)[:, None]
+    return m, time.perf_counter() - t
+
+
 # ----------------------------------------------------------------------------------------- real data
 def _hole_stats(mesh: Any) -> dict[str, Any]:
     from scipy.sparse import coo_matrix
@@ -334,6 +353,11 @@ def main() -> None:
     fusion[f"keyframes (every {cfg.keyframe_every}th, cropped)"] = {
         "seconds": stk["seconds"]["enhance"] + stk["seconds"]["mesh"], "triangles": mk.n_triangles,
         **mesh_accuracy(mk.vertices, mk.triangles, truth_rc, truth_pts)}
+    emap, t_enh = enhanced_map(frames, T_gt, cfg)
+    me, ste = rec.reconstruct(frames, T_gt, cfg, map_cloud=emap)
+    fusion["map from mapping.enhance per frame (its defaults)"] = {
+        "seconds": t_enh + ste["seconds"]["mesh"], "triangles": me.n_triangles,
+        **mesh_accuracy(me.vertices, me.triangles, truth_rc, truth_pts)}
     if not args.skip_naive:
         v, tr, dt = naive_per_frame(frames, T_gt, cfg)
         fusion["per frame, all 51 concatenated (paper)"] = {"seconds": dt, "triangles": int(len(tr)),
@@ -372,9 +396,9 @@ def main() -> None:
     for name, c in colour.items():
         print(f"{name:62s}{c['mae']:8.2f}{c['psnr_db']:9.2f}{c['pixels']:9d}{c['mae_same']:10.2f}{c['pixels_same']:9d}")
     print("\n(d) fusion (gt poses): seconds = enhance + mesh")
-    print(f"{'fusion':44s}{'seconds':>9s}{'triangles':>11s}{'rms mm':>8s}{'complete':>10s}")
+    print(f"{'fusion':52s}{'seconds':>9s}{'triangles':>11s}{'rms mm':>8s}{'complete':>10s}")
     for name, f in fusion.items():
-        print(f"{name:44s}{f['seconds']:9.2f}{f['triangles']:11d}{f['rms_m'] * 1e3:8.2f}{f['complete']:10.3f}")
+        print(f"{name:52s}{f['seconds']:9.2f}{f['triangles']:11d}{f['rms_m'] * 1e3:8.2f}{f['complete']:10.3f}")
     print("\n(e) real data: mesh_cloud")
     print(f"{'cloud':38s}{'points':>8s}{'s':>7s}{'spacing mm':>11s}{'BPA':>8s}{'alpha+':>8s}{'tri':>8s}"
           f"{'b.edges':>8s}{'holes':>7s}{'comps':>7s}{'watertight':>11s}")

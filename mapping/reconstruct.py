@@ -586,14 +586,21 @@ def _frame_world_cloud(f: PosedRgbd, T_world_cam: NDArrayF, cfg: ReconstructConf
 def _voxel_with_view(points: NDArrayF, colors: NDArrayF | None, to_cam: NDArrayF, voxel_m: float, knn: int) -> Cloud:
     """Voxel means of points and colours; normals estimated on the voxel cloud and turned toward the voxel's
     mean direction to its cameras (carried through Open3D's voxel averaging in the normals slot)."""
-    o3d = open3d()
     pc = Cloud(points, colors, to_cam).to_o3d().voxel_down_sample(voxel_m)
-    view = np.asarray(pc.normals).copy()
+    return _normals_toward(Cloud.from_o3d(pc), knn)
+
+
+def _normals_toward(cloud: Cloud, knn: int) -> Cloud:
+    """``cloud`` whose ``normals`` slot holds directions to the camera(s), with estimated normals instead,
+    each turned to its direction."""
+    o3d = open3d()
+    view = cloud.normals
+    pc = Cloud(cloud.points, cloud.colors).to_o3d()
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn))
     n = np.asarray(pc.normals).copy()
-    n *= np.where(np.einsum("ij,ij->i", n, view) < 0, -1.0, 1.0)[:, None]
-    pc.normals = o3d.utility.Vector3dVector(n)
-    return Cloud.from_o3d(pc)
+    if view is not None:
+        n *= np.where(np.einsum("ij,ij->i", n, view) < 0, -1.0, 1.0)[:, None]
+    return Cloud(cloud.points, cloud.colors, n)
 
 
 def fuse_frames(frames: list[PosedRgbd], T_world_cam: NDArrayF, config: ReconstructConfig | None = None) -> Cloud:
@@ -689,7 +696,7 @@ def reconstruct(frames: list[PosedRgbd], T_world_cam: NDArrayF, config: Reconstr
         # orient toward the nearest camera centre: every point of a side-camera pass faces the corridor
         cams = T[:, :3, 3]
         near = cams[_nearest_index(cams, map_cloud.points)] if len(cams) else map_cloud.points + [0, 0, 1]
-        map_cloud = _voxel_with_view(map_cloud.points, map_cloud.colors, near - map_cloud.points, 1e-6, cfg.normal_knn)
+        map_cloud = _normals_toward(Cloud(map_cloud.points, map_cloud.colors, near - map_cloud.points), cfg.normal_knn)
     seconds["enhance"] = time.perf_counter() - t0
     stats["map_points"] = len(map_cloud)
     stats["map_cloud"] = map_cloud
