@@ -47,7 +47,7 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from mapping.cloud import Cloud, rgbd_to_cloud, save_cloud
+from mapping.cloud import Cloud, rgbd_to_cloud
 from mapping.frames import PosedRgbd
 from slam import se3
 from slam.errors import ConfigError, DatasetError
@@ -734,23 +734,56 @@ def _tmp_path(p: Path) -> Path:
     return p.with_name(f".{p.stem}.tmp{os.getpid()}{p.suffix}")
 
 
-def write_mesh_ply(path: str | os.PathLike[str], mesh: TexturedMesh) -> None:
-    """``mesh`` as binary little-endian PLY: float vertices (x y z, nx ny nz) with uchar red green blue,
-    int faces; written atomically."""
+def ply_bytes(vertices: NDArrayF, colors: NDArrayF | None = None, normals: NDArrayF | None = None,
+              triangles: NDArrayI | None = None) -> bytes:
+    """Binary little-endian PLY: ``double x y z`` [``double nx ny nz``] [``uchar red green blue``] per vertex,
+    [``list uchar uint vertex_indices``] per face. Written by hand so that an empty mesh or cloud is a valid
+    file too (open3d refuses to write one)."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    cols: list[tuple[str, Any]] = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    if normals is not None:
+        cols += [("nx", "<f8"), ("ny", "<f8"), ("nz", "<f8")]
+    if colors is not None:
+        cols += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    rec = np.zeros(len(v), dtype=np.dtype(cols))
+    rec["x"], rec["y"], rec["z"] = v[:, 0], v[:, 1], v[:, 2]
+    if normals is not None:
+        n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        rec["nx"], rec["ny"], rec["nz"] = n[:, 0], n[:, 1], n[:, 2]
+    if colors is not None:
+        c = np.clip(np.rint(np.asarray(colors, dtype=np.float64).reshape(-1, 3) * 255.0), 0, 255).astype(np.uint8)
+        rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
+    head = ["ply", "format binary_little_endian 1.0", "comment fieldgraph mapping.reconstruct, world ENU metres",
+            f"element vertex {len(v)}"]
+    head += [f"property {'double' if t == '<f8' else 'uchar'} {name}" for name, t in cols]
+    body = rec.tobytes()
+    if triangles is not None:
+        t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        head += [f"element face {len(t)}", "property list uchar uint vertex_indices"]
+        face = np.zeros(len(t), dtype=np.dtype([("n", "u1"), ("i", "<u4", (3,))]))
+        face["n"] = 3
+        face["i"] = t
+        body += face.tobytes()
+    return ("\n".join(head + ["end_header"]) + "\n").encode("ascii") + body
+
+
+def _atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_path(p)
-    ok = open3d().io.write_triangle_mesh(str(tmp), mesh.to_o3d(), write_ascii=False, compressed=False,
-                                         write_vertex_normals=mesh.vertex_normals is not None,
-                                         write_vertex_colors=True, write_triangle_uvs=False)
-    if not ok:
-        raise OSError(f"{p}: open3d failed to write the mesh")
+    tmp.write_bytes(data)
     os.replace(tmp, p)
 
 
+def write_mesh_ply(path: str | os.PathLike[str], mesh: TexturedMesh) -> None:
+    """``mesh`` as binary PLY (:func:`ply_bytes`: vertices with normals and 8-bit colours, triangles),
+    written atomically (temporary file, then rename)."""
+    _atomic_write_bytes(path, ply_bytes(mesh.vertices, mesh.vertex_colors, mesh.vertex_normals, mesh.triangles))
+
+
 def write_map_ply(path: str | os.PathLike[str], cloud: Cloud) -> None:
-    """The fused coloured map cloud as binary PLY (``mapping.cloud.save_cloud``), atomically."""
-    save_cloud(path, cloud)
+    """The fused coloured map cloud as binary PLY (:func:`ply_bytes`, no faces), atomically."""
+    _atomic_write_bytes(path, ply_bytes(cloud.points, cloud.colors, cloud.normals))
 
 
 class _GlbBuilder:
@@ -864,8 +897,4 @@ def write_glb(path: str | os.PathLike[str], mesh: TexturedMesh, jpeg_quality: in
     """``mesh`` as binary glTF 2.0 (JSON + BIN chunk), atomically: one primitive per keyframe texture
     (JPEG image, TEXCOORD_0 = projection into it, unlit material) and one with COLOR_0 for the triangles
     no keyframe sees whole. Positions are world ENU metres under a node that turns z-up into y-up."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(p)
-    tmp.write_bytes(glb_bytes(mesh, jpeg_quality))
-    os.replace(tmp, p)
+    _atomic_write_bytes(path, glb_bytes(mesh, jpeg_quality))

@@ -215,10 +215,17 @@ def test_glb_is_valid_gltf_and_open3d_reads_it(tmp_path: Path) -> None:
     assert len(model.meshes) >= 1
 
 
-def test_empty_mesh_writes_valid_files(tmp_path: Path) -> None:
-    empty = rec.TexturedMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3)))
-    rec.write_glb(tmp_path / "e.glb", empty)
-    data = (tmp_path / "e.glb").read_bytes()
+def test_frames_without_depth_give_an_empty_mesh_and_valid_files(tmp_path: Path) -> None:
+    cam = CameraModel(40, 30, 30.0, 30.0, 19.5, 14.5)
+    frames = [_frame(np.zeros((30, 40, 3), np.uint8), np.zeros((30, 40)), cam, np.eye(4), 0.5 * k) for k in range(2)]
+    for fusion in ("map", "keyframes"):
+        mesh, st = rec.reconstruct(frames, np.stack([np.eye(4)] * 2), rec.ReconstructConfig(fusion=fusion))
+        assert mesh.n_triangles == 0 and st["reason"] == "too_few_points"
+    rec.write_mesh_ply(tmp_path / "mesh.ply", mesh)
+    rec.write_map_ply(tmp_path / "map.ply", st["map_cloud"])
+    rec.write_glb(tmp_path / "mesh.glb", mesh)
+    assert len(open3d().io.read_triangle_mesh(str(tmp_path / "mesh.ply")).vertices) == 0
+    data = (tmp_path / "mesh.glb").read_bytes()
     assert struct.unpack_from("<III", data, 0)[2] == len(data)
     json.loads(data[20:20 + struct.unpack_from("<I", data, 12)[0]])
 
