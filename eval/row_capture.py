@@ -177,24 +177,28 @@ def canopy_test_config(gap_fraction: float, radii_m: tuple[float, ...], lighting
     assert isinstance(crop, CropConfig)
     start = 1.0
     rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
-    target = gap_fraction * wall_m * (top - bottom)
+    target = gap_fraction * wall_m * (roi_h[1] - roi_h[0])
     gaps: list[tuple[int, float, float, float]] = []
-    area, k, tries = 0.0, 0, 0
-    while area < target and tries < 5000:
-        r = radii_m[k % len(radii_m)]
-        tries += 1
-        if area + np.pi * r * r > target * 1.15 and gaps:
-            k += 1
-            if k > 4 * len(radii_m):
-                break
-            continue
-        u = rng.uniform(start + r + 0.08, start + wall_m - r - 0.08)
+    area = 0.0
+    cycle = list(radii_m)
+    k = 0
+    while area < target and cycle:
+        r = cycle[k % len(cycle)]
         lo, hi = roi_h[0] + r + 0.08, roi_h[1] - r - 0.08
-        h = rng.uniform(lo, hi) if hi > lo else 0.5 * (bottom + top)
-        if all((u - gu) ** 2 + (h - gh) ** 2 > (r + gr + 0.08) ** 2 for _, gu, gh, gr in gaps):
-            gaps.append((1, float(u), float(h), float(r)))
-            area += np.pi * r * r
+        placed = False
+        if area + np.pi * r * r <= target * 1.1 or not gaps:
+            for _ in range(300):
+                u = rng.uniform(start + r + 0.08, start + wall_m - r - 0.08)
+                h = rng.uniform(lo, hi) if hi > lo else 0.5 * (roi_h[0] + roi_h[1])
+                if all((u - gu) ** 2 + (h - gh) ** 2 > (r + gr + 0.12) ** 2 for _, gu, gh, gr in gaps):
+                    gaps.append((1, float(u), float(h), float(r)))
+                    area += np.pi * r * r
+                    placed = True
+                    break
+        if placed:
             k += 1
+        else:
+            cycle.remove(r)  # too big for what is left (or no room): go on with the others
     looks = dict(_default_looks())
     if leaf == "light":
         looks["leaf"] = MaterialLook((0.10, 0.25, 0.04), (0.45, 0.75, 0.20), 0.3, tint=0.35)
