@@ -5,7 +5,11 @@ Geman-McClure kernel (``kiss_icp.registration``) run against ``kiss_icp.mapping.
 at a sequence of correspondence distances, coarse to fine (default 0.20 / 0.06 / 0.02 m). KISS-ICP
 searches a point's nearest neighbour in the 27 voxels around it, so a correspondence distance ``d``
 needs a map whose voxels are at least ``d`` wide: each tier has its own map (voxel = ``d``), all
-fed with the same registered scans (:class:`TieredMap`).
+fed with the same registered scans (:class:`TieredMap`). After the tiers, a few Gauss-Newton
+iterations of point-to-plane ICP at the finest distance (``plane_iterations``, default 10; 0 turns
+it off): KISS-ICP's point-to-point residual between two voxel samplings of the same leaves is biased
+by the sampling, and on the rendered row its frame-to-map chain drifted 4.6 cm and 0.6 deg in 30
+frames (7 m) where the polished chain drifted 5 mm (bench/register.py prints both).
 
 - ``trajectory`` (ours, default): scan k starts at ``T_seed[k] = T_world_base(t_k) @ T_base_cam``
   from the optimized trajectory and is refined against the map built so far; the refinement is
@@ -107,6 +111,9 @@ class RegisterConfig:
     degenerate: DegeneratePolicy = "seed"
     """What a degenerate scan keeps: ``seed`` (all of it) or ``project`` (the ICP correction along the
     well-conditioned directions only)."""
+    plane_iterations: int = 10
+    """Gauss-Newton iterations of the point-to-plane polish after the KISS-ICP tiers, at the finest
+    distance (0: KISS-ICP's point-to-point only)."""
     normal_neighbours: int = 20
     """Neighbours used to estimate normals of scans that come without them."""
     max_threads: int = 0
@@ -133,6 +140,9 @@ class RegisterConfig:
         for name in ("max_iterations", "max_points_per_voxel", "normal_neighbours"):
             if not getattr(self, name) >= 1:
                 raise ConfigError(f"{w}: {name} must be >= 1, got {getattr(self, name)}")
+        if self.plane_iterations < 0:
+            raise ConfigError(f"{w}: plane_iterations must be >= 0 (0: no point-to-plane polish), "
+                              f"got {self.plane_iterations}")
         if self.max_threads < 0:
             raise ConfigError(f"{w}: max_threads must be >= 0 (0: all cores), got {self.max_threads}")
         if not 0 < self.fitness_min <= 1:
@@ -300,11 +310,58 @@ def fit_quality(points_map: NDArrayF, normals_map: NDArrayF | None, map_: Tiered
     return fitness, rmse, n_in, evals, evecs, c, L
 
 
+def _point_to_plane(src: NDArrayF, normals: NDArrayF, map_: TieredMap, T: NDArrayF, distance_m: float,
+                    iterations: int, convergence: float) -> NDArrayF:
+    """Gauss-Newton point-to-plane polish of ``T`` against the finest tier's points.
+
+    Residual ``n_i . (T p_i - q_i)`` with ``q_i`` the nearest map point within ``distance_m`` and
+    ``n_i`` the source normal turned into the map frame; Geman-McClure weights of scale
+    ``distance_m / 3``; the update ``[omega, v]`` is taken about the matched points' centroid ``c``
+    (``p' = R (p - c) + c + v``). Point-to-point ICP between two voxel samplings of the same leaves
+    is biased by the sampling (on the rendered row KISS-ICP's chain drifted 0.6 % and 0.6 deg over
+    30 frames where point-to-plane did not, bench/register.py); the plane residual is not.
+    """
+    from scipy.spatial.transform import Rotation
+
+    tree, pts = map_.tree()
+    sigma2 = (distance_m / 3.0) ** 2
+    for _ in range(iterations):
+        p = se3.transform_points(T, src)
+        n = normals @ T[:3, :3].T
+        d, idx = tree.query(p, k=1, distance_upper_bound=distance_m)
+        ok = np.isfinite(d)
+        if int(ok.sum()) < 6:
+            break
+        p, n, q = p[ok], n[ok], pts[idx[ok]]
+        r = np.einsum("ij,ij->i", n, p - q)
+        w = 1.0 / (1.0 + r * r / sigma2) ** 2
+        c = p.mean(axis=0)
+        J = np.hstack([np.cross(p - c, n), n])
+        H = (J * w[:, None]).T @ J
+        g = (J * w[:, None]).T @ r
+        # Levenberg damping (a planar scan leaves H singular) and a step no longer than the distance:
+        # a polish must not leave the basin KISS-ICP found
+        H[np.diag_indices(6)] += 1e-3 * max(float(np.trace(H)) / 6.0, 1e-12)
+        try:
+            delta = -np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            break
+        radius = float(np.sqrt(np.mean(np.sum((p - c) ** 2, axis=1))))
+        step = float(np.linalg.norm(delta[3:])) + float(np.linalg.norm(delta[:3])) * radius
+        if step > distance_m:
+            delta *= distance_m / step
+        R = Rotation.from_rotvec(delta[:3]).as_matrix()
+        T = se3.make_T(R, c - R @ c + delta[3:]) @ T
+        if float(np.linalg.norm(delta)) < convergence:
+            break
+    return T
+
+
 def tiered_icp(source_points: NDArrayF, map_: TieredMap | Cloud | NDArrayF, T_init: NDArrayF,
                distances_m: Sequence[float], *, voxel_size_m: float = 0.01, max_iterations: int = 100,
                convergence: float = 1e-4, gate_distance_m: float | None = None,
                source_normals: NDArrayF | None = None, max_points_per_voxel: int = 20,
-               max_threads: int = 0) -> IcpResult:
+               max_threads: int = 0, plane_iterations: int = 10) -> IcpResult:
     """Align ``source_points`` (N,3, source frame) to ``map_`` starting at ``T_init`` (4,4, map_T_source).
 
     One KISS-ICP run per distance in ``distances_m`` (coarse to fine, metres), each against the tier's
@@ -313,6 +370,8 @@ def tiered_icp(source_points: NDArrayF, map_: TieredMap | Cloud | NDArrayF, T_in
     with the same distances, or points (a Cloud or (M,3) array) from which one is built. Fitness,
     RMSE and degeneracy are measured at ``gate_distance_m`` (default: the middle distance) with the
     source at ``voxel_size_m`` and its normals (``source_normals`` (N,3), estimated when None).
+    ``plane_iterations`` > 0 adds a point-to-plane polish at the finest distance after the KISS-ICP
+    tiers (:func:`_point_to_plane`).
     """
     from kiss_icp.registration import Registration
 
@@ -347,6 +406,12 @@ def tiered_icp(source_points: NDArrayF, map_: TieredMap | Cloud | NDArrayF, T_in
         tier_poses.append(T.copy())
     gate = gate_distance_m if gate_distance_m is not None else d[len(d) // 2]
     normals = source_normals if source_normals is not None else estimate_normals(src)
+    if plane_iterations > 0:
+        # on the fine tier's sampling (KISS-ICP's own fine-tier source), normals of the nearest point
+        src_p = _voxel_down(src, tmap.voxels_m[-1])
+        _, nn = cKDTree(src).query(src_p, k=1)
+        T = _point_to_plane(src_p, normals[nn], tmap, T, d[-1], plane_iterations, convergence)
+        tier_poses.append(T.copy())
     fit, rmse, n_in, ev, evec, c, L = fit_quality(se3.transform_points(T, src), normals @ T[:3, :3].T, tmap, gate)
     return IcpResult(T, fit, rmse, n_in, ev, evec, c, L, tier_poses)
 
@@ -556,7 +621,8 @@ def register_scans(scans_cam: list[Cloud], T_seed: NDArrayF | None, config: Regi
                 res = tiered_icp(scan.points, tmap, guess, cfg.distances_m, voxel_size_m=cfg.voxel_size_m,
                                  max_iterations=cfg.max_iterations, convergence=cfg.convergence,
                                  gate_distance_m=cfg.gate_distance_m, source_normals=normals,
-                                 max_points_per_voxel=cfg.max_points_per_voxel, max_threads=cfg.max_threads)
+                                 max_points_per_voxel=cfg.max_points_per_voxel, max_threads=cfg.max_threads,
+                                 plane_iterations=cfg.plane_iterations)
                 fitness[k], rmse[k], min_eig[k] = res.fitness, res.rmse_m, res.min_eig
                 if cfg.method == "icp":
                     final, accepted[k] = res.T_map_source, True

@@ -63,18 +63,19 @@ def _scan(world: NDArrayF, T_world_cam: NDArrayF, rng: np.random.Generator, half
     return Cloud(se3.transform_points(se3.inv(T_world_cam), pts))
 
 
-def test_tiered_icp_recovers_a_small_transform() -> None:
+@pytest.mark.parametrize("plane_iterations", [0, 10])
+def test_tiered_icp_recovers_a_small_transform(plane_iterations: int) -> None:
     rng = np.random.default_rng(0)
     world = _structured(rng)
     T_true = se3.make_T(se3.rpy_to_R(0.03, -0.02, 0.04), [0.05, -0.04, 0.03])
     src = se3.transform_points(se3.inv(T_true), _structured(rng)) + rng.normal(0.0, 0.001, (8000, 3))
-    res = tiered_icp(src, world, np.eye(4), (0.20, 0.06, 0.02), voxel_size_m=0.01)
+    res = tiered_icp(src, world, np.eye(4), (0.20, 0.06, 0.02), voxel_size_m=0.01, plane_iterations=plane_iterations)
     err = se3.inv(T_true) @ res.T_map_source
     assert np.linalg.norm(err[:3, 3]) < 0.003  # m
     assert np.rad2deg(se3.rot_angle(err[:3, :3])) < 0.2  # deg
     assert res.fitness > 0.95 and res.rmse_m < 0.015  # independent samplings ~2 cm apart: NN distance ~1 cm
     assert res.min_eig > 0.05  # a box corner is not degenerate
-    assert len(res.tier_poses) == 3
+    assert len(res.tier_poses) == 3 + (plane_iterations > 0)
 
 
 def test_planar_scan_is_degenerate_and_keeps_its_seed() -> None:
