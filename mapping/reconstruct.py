@@ -203,8 +203,14 @@ def _estimate_normals(pc: Any, knn: int, viewpoint: NDArrayF | None) -> None:
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn))
     if viewpoint is not None:
         pc.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64))
-    else:
+        return
+    try:
         pc.orient_normals_consistent_tangent_plane(min(knn, max(3, len(pc.points) - 1)))
+    except RuntimeError as e:  # a graph open3d cannot span (near-degenerate sets): point away from the centroid
+        logger.debug("consistent normal orientation failed (%s); orienting outward from the centroid", e)
+        pts = np.asarray(pc.points)
+        pc.orient_normals_towards_camera_location(pts.mean(axis=0))
+        pc.normals = open3d().utility.Vector3dVector(-np.asarray(pc.normals))
 
 
 def mesh_cloud(cloud: Cloud, config: ReconstructConfig | None = None,
@@ -212,11 +218,12 @@ def mesh_cloud(cloud: Cloud, config: ReconstructConfig | None = None,
     """Ball pivoting fused with an alpha shape over one cloud (any frame; world or camera).
 
     ``cloud.normals`` are used where given (oriented: they decide which way triangles face); else they
-    are estimated and oriented toward ``viewpoint`` (3,) (the camera centre), or consistently (MST)
-    without one. Returns an ``open3d.geometry.TriangleMesh`` (vertices are input points, with their
-    colours and normals) and stats: ``n_points``, ``spacing_m``, ``bpa_radii_m``, ``alpha_m``,
-    ``bpa_triangles``, ``alpha_triangles``, ``alpha_kept``, ``triangles``, ``reason`` (why the mesh is
-    empty, else None), ``alpha_reason`` (why no alpha shape was added, else None), ``bpa_s``, ``alpha_s``.
+    are estimated and oriented toward ``viewpoint`` (3,) (the camera centre), or consistently (MST;
+    outward from the centroid where that fails) without one. Returns an ``open3d.geometry.TriangleMesh``
+    (vertices are input points, with their colours and normals) and stats: ``n_points``,
+    ``spacing_m``, ``bpa_radii_m``, ``alpha_m``, ``bpa_triangles``, ``alpha_points``,
+    ``alpha_triangles``, ``alpha_kept``, ``triangles``, ``reason`` (why the mesh is empty, else None),
+    ``alpha_reason`` (why no alpha shape was added, else None), ``bpa_s``, ``alpha_s``.
     """
     cfg = config or ReconstructConfig()
     o3d = open3d()
