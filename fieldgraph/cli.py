@@ -67,6 +67,29 @@ def _parser() -> argparse.ArgumentParser:
                    help="KITTI drift segment lengths in m, comma-separated (default 100..800, or 10..80 on short runs)")
     e.add_argument("--json", type=Path, default=None, help="write the results as JSON")
 
+    r = sub.add_parser("reconstruct", help="3D map, textured mesh and canopy density of a run's side-camera frames")
+    r.add_argument("run_dir", type=Path, help="run folder with cameras/<cam>/rgb|depth (docs/run_folder.md)")
+    r.add_argument("-o", "--out", type=Path, required=True, help="output folder")
+    r.add_argument("--trajectory", type=Path, default=None,
+                   help="T_world_base trajectory (TUM/KITTI/EuRoC): fieldgraph optimize's trajectory.tum "
+                        "(default RUN/trajectory.tum)")
+    r.add_argument("--register", choices=["trajectory", "icp", "none"], default=None,
+                   help="trajectory-seeded ICP with fallback (default), ICP-only chaining, or the trajectory as is")
+    r.add_argument("--camera", default=None, help="RGB-D camera (default cam_side)")
+    r.add_argument("--every", type=int, default=None, help="use every n-th frame (default 1)")
+    r.add_argument("--config", type=Path, default=None, help="YAML mapping config (docs/mapping.md); flags override it")
+    r.add_argument("--no-rerun", action="store_true", help="do not write recording.rrd")
+
+    c = sub.add_parser("canopy", help="canopy density index (CDI) of a run or of one coloured cloud")
+    c.add_argument("input", type=Path, help="run folder (as reconstruct, without meshing) or a coloured "
+                                            "PLY/PCD/LAS/LAZ cloud of one canopy wall, already registered")
+    c.add_argument("-o", "--out", type=Path, required=True, help="output folder (canopy.json, canopy.png, ...)")
+    c.add_argument("--trajectory", type=Path, default=None, help="run input: as for reconstruct")
+    c.add_argument("--ground-z", type=float, default=None,
+                   help="cloud input: ground height (m, the cloud's z) for the canopy's height band (default none)")
+    c.add_argument("--config", type=Path, default=None, help="YAML mapping config (its canopy: section is used)")
+    c.add_argument("--no-rerun", action="store_true", help="do not write recording.rrd (run input)")
+
     from fieldgraph.tags_cmd import add_tags_parser
 
     add_tags_parser(sub)

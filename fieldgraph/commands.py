@@ -168,3 +168,92 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"demo finished in {time.perf_counter() - t0:.1f} s; open {args.out / 'report.html'} "
           f"(rerun: rerun {args.out}/<preset>/recording.rrd)")
     return 0
+
+
+def _map_config(args: argparse.Namespace) -> Any:
+    from dataclasses import replace
+
+    from fieldgraph.map_pipeline import load_map_config
+
+    cfg = load_map_config(args.config)
+    if getattr(args, "register", None):
+        cfg = replace(cfg, register=replace(cfg.register, method=args.register))
+    if getattr(args, "camera", None):
+        cfg = replace(cfg, camera=args.camera)
+    if getattr(args, "every", None):
+        cfg = replace(cfg, every=args.every)
+    if getattr(args, "no_rerun", False):
+        cfg = replace(cfg, rerun=False)
+    return cfg
+
+
+def _map_progress() -> Any:
+    """``progress(stage, done, total)`` for the mapping stages: one bar per stage, closed at the next."""
+    from fieldgraph import progress
+
+    state: dict[str, Any] = {"stage": None, "done": 0, "bar": None}
+
+    def tick(stage: str, done: int, total: int) -> None:
+        if stage != state["stage"]:
+            if state["bar"] is not None:
+                state["bar"][1]()
+            state.update(stage=stage, done=0, bar=progress.callback(stage, total))
+        state["bar"][0](max(done - state["done"], 0))
+        state["done"] = done
+
+    return tick
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from fieldgraph.map_pipeline import MapPipeline, evaluate_against_truth
+
+    pipe = MapPipeline(args.run_dir, args.trajectory, _map_config(args), mesh=True, progress=_map_progress())
+    result = pipe.run()
+    pipe.write(args.out, result, evaluate_against_truth(args.run_dir, result))
+    rep = result.report
+    can = rep["canopy"]
+    rec = rep.get("reconstruct") or {}
+    reg = rep["register"]
+    print(f"{rep['n_frames']} frames: {reg['n_accepted']}/{reg['n_scans']} ICP-refined ({reg['method']}), "
+          f"map {rep['map_points']} points, mesh {rec.get('triangles', 0)} triangles; "
+          f"CDI {can['cdi']:.3f} over {len(can['walls'])} wall(s); "
+          f"{sum(rep['seconds'].values()):.1f} s; wrote {args.out}")
+    ev = rep.get("evaluation")
+    if ev:
+        print("against the simulated truth: " + ", ".join(f"{k} {v:.4f}" for k, v in ev.items() if isinstance(v, float)))
+    return 0
+
+
+def cmd_canopy(args: argparse.Namespace) -> int:
+    from fieldgraph.map_pipeline import MapPipeline, assess_cloud_file
+    from fieldgraph.pipeline import write_json
+
+    cfg = _map_config(args)
+    out: Path = args.out
+    if args.input.is_dir():
+        pipe = MapPipeline(args.input, args.trajectory, cfg, mesh=False, progress=_map_progress())
+        result = pipe.run()
+        pipe.write(out, result)
+        can = result.report["canopy"]
+        print(f"CDI {can['cdi']:.3f} (gap fraction {can['gap_fraction']:.3f}) over {len(can['walls'])} wall(s), "
+              f"{len(can['plants'])} plant(s); wrote {out}")
+        return 0
+    from fieldgraph.config import to_dict
+    from fieldgraph.map_report import canopy_figure
+    from inspection.canopy import CANOPY_FORMAT
+
+    res = assess_cloud_file(args.input, cfg.canopy, args.ground_z)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"format": CANOPY_FORMAT, "input": str(args.input), **res.to_dict(), "walls": [res.to_dict()],
+           "plants": res.plants, "config": to_dict(cfg.canopy)}
+    write_json(out / "canopy.json", doc)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = canopy_figure(res, args.input.name)
+    FigureCanvasAgg(fig)
+    tmp = out / ".canopy.tmp.png"
+    fig.savefig(tmp, dpi=100)
+    tmp.replace(out / "canopy.png")
+    print(f"{args.input.name}: CDI {res.total.cdi:.3f} (gap fraction {res.total.gap_fraction:.3f}, "
+          f"{res.total.n_full} full-canopy cells, {len(res.batches)} batches); wrote {out}")
+    return 0

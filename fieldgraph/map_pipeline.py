@@ -1,0 +1,409 @@
+"""``fieldgraph reconstruct`` / ``fieldgraph canopy``: the mapping stage on an optimized trajectory.
+
+:class:`MapPipeline` takes a run folder with side-camera RGB-D frames (``cameras/<cam>/rgb|depth``)
+and a trajectory (``T_world_base``: the output of ``fieldgraph optimize``, or the run's own
+``trajectory.tum``), and runs, as named steps:
+
+1. ``_load``: the frames, each posed ``T_world_base(t) @ T_base_cam`` (the registration's seed);
+2. ``_enhance``: ``mapping.enhance`` on every frame's cloud in the camera frame;
+3. ``_register``: ``mapping.register`` (trajectory-seeded tiered ICP by default) and the fused map;
+4. ``_reconstruct``: ``mapping.reconstruct`` (ball pivoting + alpha shapes, projective texturing);
+5. ``_canopy``: the frames split into walls (consecutive frames looking the same way: one side of one
+   row per pass), each wall's canopy cloud fused at ``canopy_voxel_m`` from the registered frames and
+   assessed by ``inspection.canopy`` (per wall, per batch and per plant when the run has a planting
+   layout, ``world.json``);
+6. ``write``: ``map.ply``, ``mesh.ply``, ``mesh.glb``, ``canopy.json``, ``report.json``,
+   ``report.html``, ``recording.rrd`` and the resolved ``map_config.yaml``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from inspection.canopy import CANOPY_FORMAT, CanopyConfig, CanopyError, CanopyResult, CanopyStats, assess_canopy
+from mapping.cloud import Cloud, load_cloud, rgbd_to_cloud
+from mapping.enhance import EnhanceConfig, EnhanceReport, enhance
+from mapping.frames import PosedRgbd, posed_rgbd
+from mapping.reconstruct import ReconstructConfig, TexturedMesh, reconstruct, write_glb, write_map_ply, write_mesh_ply
+from mapping.register import RegisterConfig, Registration, register_scans
+from slam.datasets import RunFolder
+from slam.errors import ConfigError, DatasetError
+from slam.o3d import open3d
+from slam.trajectory import Trajectory
+
+logger = logging.getLogger(__name__)
+NDArrayF = npt.NDArray[np.float64]
+
+
+@dataclass
+class MapConfig:
+    """Everything ``fieldgraph reconstruct`` and ``fieldgraph canopy`` use."""
+
+    camera: str = "cam_side"
+    """The RGB-D camera whose frames are mapped."""
+    every: int = 1
+    """Use every n-th frame (frames)."""
+    enhance: EnhanceConfig = field(default_factory=EnhanceConfig)
+    """Per-frame point-cloud enhancement (docs/mapping.md)."""
+    register: RegisterConfig = field(default_factory=RegisterConfig)
+    """Registration of the frames (docs/mapping.md)."""
+    reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
+    """Surface reconstruction and texturing (docs/mapping.md)."""
+    canopy: CanopyConfig = field(default_factory=CanopyConfig)
+    """Canopy density assessment (docs/canopy.md)."""
+    canopy_voxel_m: float = 0.005
+    """Voxel of the canopy cloud fused per wall, metres (the canopy grid is 4 mm: fuse finer than 1 cm)."""
+    canopy_stride: int = 2
+    """Pixel stride of the back-projection for the canopy cloud (px)."""
+    canopy_depth_max_m: float = 2.5
+    """Farthest depth used for the canopy cloud, metres (the next row, seen through the gaps, is cut off
+    by the slab anyway)."""
+    wall_angle_deg: float = 30.0
+    """A new wall starts where the camera turns by more than this from the wall's first frame, degrees."""
+    wall_jump_m: float = 2.0
+    """... or where the camera moves more than this between two frames, metres."""
+    min_wall_frames: int = 3
+    """Fewest frames of a wall that is assessed (frames)."""
+    base_height_m: float = 0.0
+    """Height of the trajectory's base origin above the ground, metres (the canopy's height band)."""
+    rerun: bool = True
+    """Write ``recording.rrd``."""
+    html: bool = True
+    """Write ``report.html``."""
+
+    def __post_init__(self) -> None:
+        if self.every < 1 or self.canopy_stride < 1 or self.min_wall_frames < 1:
+            raise ConfigError("map: every, canopy_stride and min_wall_frames must be >= 1")
+        for name in ("canopy_voxel_m", "canopy_depth_max_m", "wall_angle_deg", "wall_jump_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"map: {name} must be > 0, got {getattr(self, name)}")
+
+
+def load_map_config(path: str | Path | None) -> MapConfig:
+    """A MapConfig from YAML (every key optional; unknown keys raise), or the defaults."""
+    if path is None:
+        return MapConfig()
+    import yaml
+
+    from fieldgraph.config import from_dict
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: no such config file")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: not valid YAML ({e})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: expected a mapping at top level")
+    cfg: MapConfig = from_dict(MapConfig, data, str(p))
+    return cfg
+
+
+@dataclass
+class Wall:
+    """One canopy wall: consecutive frames looking the same way, and its assessment."""
+
+    frames: list[int]
+    result: CanopyResult | None = None
+    reason: str | None = None
+    ground_z: float = 0.0
+
+
+@dataclass
+class MapResult:
+    """What :meth:`MapPipeline.run` made (arrays for the writers and the viewers)."""
+
+    report: dict[str, Any]
+    frames: list[PosedRgbd]
+    registration: Registration | None
+    map_cloud: Cloud | None
+    mesh: TexturedMesh | None
+    walls: list[Wall]
+    trajectory: Trajectory
+
+
+def split_walls(T_world_cam: NDArrayF, angle_deg: float, jump_m: float) -> list[list[int]]:
+    """Consecutive frame indices grouped into walls: a new wall where the optical axis turns by more
+    than ``angle_deg`` from the wall's first frame or the camera jumps more than ``jump_m``."""
+    groups: list[list[int]] = []
+    cos_max = np.cos(np.deg2rad(angle_deg))
+    for k in range(len(T_world_cam)):
+        z = T_world_cam[k, :3, 2]
+        if groups:
+            first = T_world_cam[groups[-1][0], :3, 2]
+            prev = T_world_cam[groups[-1][-1], :3, 3]
+            if z @ first >= cos_max and np.linalg.norm(T_world_cam[k, :3, 3] - prev) <= jump_m:
+                groups[-1].append(k)
+                continue
+        groups.append([k])
+    return groups
+
+
+class MapPipeline:
+    """The mapping stage of one run (see the module docstring): ``run()`` then ``write(out)``."""
+
+    def __init__(self, run_dir: str | Path, trajectory: str | Path | None = None, config: MapConfig | None = None,
+                 mesh: bool = True, progress: Any = None) -> None:
+        self.run_dir = Path(run_dir)
+        self.run_folder = RunFolder(self.run_dir)
+        self.config = config or MapConfig()
+        self.mesh = mesh
+        self.progress = progress
+        if trajectory is None:
+            trajectory = self.run_dir / "trajectory.tum"
+            if not trajectory.is_file():
+                raise DatasetError(f"{self.run_dir}: no trajectory.tum; pass --trajectory with the output of "
+                                   f"`fieldgraph optimize {self.run_dir} -o OUT` (OUT/trajectory.tum)")
+        self.trajectory_path = Path(trajectory)
+        if not self.trajectory_path.is_file():
+            raise DatasetError(f"{self.trajectory_path}: no such trajectory file")
+        self.seconds: dict[str, float] = {}
+
+    # --- the steps ----------------------------------------------------------------------------------
+    def run(self) -> MapResult:
+        t0 = time.perf_counter()
+        traj, frames = self._load()
+        self.seconds["load"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        scans, enh = self._enhance(frames)
+        self.seconds["enhance"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        reg, map_cloud = self._register(frames, scans)
+        self.seconds["register"] = time.perf_counter() - t0
+        mesh, rec_stats = None, None
+        if self.mesh:
+            t0 = time.perf_counter()
+            mesh, rec_stats = self._reconstruct(frames, reg, map_cloud)
+            self.seconds["reconstruct"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        walls = self._canopy(frames, reg.T_world_cam, traj)
+        self.seconds["canopy"] = time.perf_counter() - t0
+        report = self._report(frames, enh, reg, map_cloud, rec_stats, walls)
+        return MapResult(report, frames, reg, map_cloud, mesh, walls, traj)
+
+    def _load(self) -> tuple[Trajectory, list[PosedRgbd]]:
+        cfg = self.config
+        traj = Trajectory.read(self.trajectory_path)
+        frames = list(posed_rgbd(self.run_folder, traj, cfg.camera, every=cfg.every))
+        if not frames:
+            raise DatasetError(f"{self.run_dir}/cameras/{cfg.camera}: no RGB-D frames (rgb/ and depth/ PNGs) "
+                               f"inside the trajectory's time span {traj.stamps[0]:.2f}..{traj.stamps[-1]:.2f} s")
+        logger.info("mapping %d %s frames of %s", len(frames), cfg.camera, self.run_dir)
+        return traj, frames
+
+    def _enhance(self, frames: list[PosedRgbd]) -> tuple[list[Cloud], list[EnhanceReport]]:
+        scans, reports = [], []
+        for k, f in enumerate(frames):
+            cloud, rep = enhance(rgbd_to_cloud(f.rgb, f.depth_m, f.camera), self.config.enhance, np.zeros(3))
+            scans.append(cloud)
+            reports.append(rep)
+            self._tick("enhance", k + 1, len(frames))
+        return scans, reports
+
+    def _register(self, frames: list[PosedRgbd], scans: list[Cloud]) -> tuple[Registration, Cloud]:
+        seeds = np.stack([f.T_world_cam for f in frames])
+        return register_scans(scans, seeds, self.config.register,
+                              progress=lambda k, n: self._tick("register", k, n))
+
+    def _reconstruct(self, frames: list[PosedRgbd], reg: Registration, map_cloud: Cloud
+                     ) -> tuple[TexturedMesh, dict[str, Any]]:
+        mesh, stats = reconstruct(frames, reg.T_world_cam, self.config.reconstruct, map_cloud=map_cloud,
+                                  progress=lambda stage, k, n: self._tick(stage, k, n))
+        stats.pop("map_cloud", None)
+        return mesh, stats
+
+    def _canopy(self, frames: list[PosedRgbd], T_world_cam: NDArrayF, traj: Trajectory) -> list[Wall]:
+        cfg = self.config
+        plants, plant_ids = _planting_layout(self.run_dir)
+        walls = []
+        for idx in split_walls(T_world_cam, cfg.wall_angle_deg, cfg.wall_jump_m):
+            wall = Wall(idx)
+            walls.append(wall)
+            if len(idx) < cfg.min_wall_frames:
+                wall.reason = f"{len(idx)} frame(s) < min_wall_frames {cfg.min_wall_frames}"
+                continue
+            cloud = canopy_cloud([frames[k] for k in idx], T_world_cam[idx], cfg)
+            base = traj.interpolate(np.clip([frames[k].stamp for k in idx], traj.stamps[0], traj.stamps[-1])).poses
+            up = np.asarray(cfg.canopy.up, dtype=np.float64) / np.linalg.norm(cfg.canopy.up)
+            wall.ground_z = float(np.median(base[:, :3, 3] @ up)) - cfg.base_height_m
+            travel = T_world_cam[idx[-1], :3, 3] - T_world_cam[idx[0], :3, 3]
+            hint = travel if np.linalg.norm(travel - (travel @ up) * up) > 0.2 else None
+            near = None
+            if plants is not None:
+                # the planted positions in front of this wall's cameras (within 3 m, on the viewing side)
+                cams = T_world_cam[idx, :3, 3]
+                d = np.min(np.linalg.norm(plants[:, None, :2] - cams[None, :, :2], axis=2), axis=1)
+                look = np.mean(T_world_cam[idx, :3, 2], axis=0)
+                ahead = (plants - cams.mean(axis=0)) @ look > 0
+                near = np.flatnonzero((d < 3.0) & ahead)
+            try:
+                wall.result = assess_canopy(
+                    cloud, cfg.canopy, ground_z=wall.ground_z, along_hint=hint,
+                    plants_xyz=None if near is None or not len(near) else plants[near],  # type: ignore[index]
+                    plant_ids=None if near is None or not len(near) else plant_ids[near])  # type: ignore[index]
+                if wall.result.plants:
+                    # keep the plants on this wall's line only (the layout holds every row)
+                    across = np.abs(wall.result.wall.to_wall(np.array([p["xyz"] for p in wall.result.plants]))[:, 2])
+                    wall.result.plants = [p for p, a in zip(wall.result.plants, across) if a < 0.6]
+            except CanopyError as e:
+                wall.reason = str(e)
+            self._tick("canopy", len(walls), len(walls))
+        return walls
+
+    def _tick(self, stage: str, k: int, n: int) -> None:
+        if self.progress is not None:
+            self.progress(stage, k, n)
+
+    # --- the report ---------------------------------------------------------------------------------
+    def _report(self, frames: list[PosedRgbd], enh: list[EnhanceReport], reg: Registration, map_cloud: Cloud,
+                rec_stats: dict[str, Any] | None, walls: list[Wall]) -> dict[str, Any]:
+        removed: dict[str, int] = {}
+        secs: dict[str, float] = {}
+        for r in enh:
+            for step, n in r.removed.items():
+                removed[step] = removed.get(step, 0) + int(n)
+            for step, dt in r.seconds.items():
+                secs[step] = secs.get(step, 0.0) + float(dt)
+        return {
+            "run": str(self.run_dir), "trajectory": str(self.trajectory_path), "camera": self.config.camera,
+            "n_frames": len(frames), "stamps": [frames[0].stamp, frames[-1].stamp],
+            "enhance": {"n_in": int(sum(r.n_in for r in enh)), "n_out": int(sum(r.n_out for r in enh)),
+                        "removed": removed, "seconds": secs},
+            "register": reg.as_dict(),
+            "map_points": len(map_cloud),
+            "reconstruct": rec_stats,
+            "canopy": canopy_doc(walls, self.config.canopy),
+            "seconds": self.seconds,
+        }
+
+    # --- writing ------------------------------------------------------------------------------------
+    def write(self, out: str | Path, result: MapResult, evaluation: dict[str, Any] | None = None) -> None:
+        from fieldgraph.config import save_config
+        from fieldgraph.pipeline import write_json
+
+        t0 = time.perf_counter()
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        if result.map_cloud is not None:
+            write_map_ply(out / "map.ply", result.map_cloud)
+        if result.mesh is not None:
+            write_mesh_ply(out / "mesh.ply", result.mesh)
+            write_glb(out / "mesh.glb", result.mesh, self.config.reconstruct.jpeg_quality)
+        write_json(out / "canopy.json", result.report["canopy"])
+        save_config(self.config, out / "map_config.yaml")
+        if evaluation is not None:
+            result.report["evaluation"] = evaluation
+        self.seconds["write"] = time.perf_counter() - t0
+        result.report["seconds"] = self.seconds
+        write_json(out / "report.json", {"mapping": result.report})
+        if self.config.html:
+            from fieldgraph.map_report import write_map_html
+
+            write_map_html(out / "report.html", result)
+        if self.config.rerun:
+            from fieldgraph.map_viz import write_map_recording
+
+            write_map_recording(out / "recording.rrd", result)
+
+
+def canopy_cloud(frames: list[PosedRgbd], T_world_cam: NDArrayF, cfg: MapConfig) -> Cloud:
+    """The frames' points in the world (registered poses), fused at ``cfg.canopy_voxel_m``."""
+    o3d = open3d()
+    pc = o3d.geometry.PointCloud()
+    for f, T in zip(frames, T_world_cam):
+        c = rgbd_to_cloud(f.rgb, f.depth_m, f.camera, depth_max_m=cfg.canopy_depth_max_m, stride=cfg.canopy_stride)
+        pc += c.transformed(T).to_o3d().voxel_down_sample(cfg.canopy_voxel_m)
+    return Cloud.from_o3d(pc.voxel_down_sample(cfg.canopy_voxel_m))
+
+
+def canopy_doc(walls: list[Wall], cfg: CanopyConfig) -> dict[str, Any]:
+    """``canopy.json`` (format ``fieldgraph.canopy/1``, docs/canopy.md) of the assessed walls."""
+    from fieldgraph.config import to_dict
+
+    done = [w for w in walls if w.result is not None]
+    n_full = sum(w.result.total.n_full for w in done if w.result is not None)
+    n_gap = sum(w.result.total.n_gap for w in done if w.result is not None)
+    n_can = sum(w.result.total.n_canopy for w in done if w.result is not None)
+    total = CanopyStats.of(n_can, n_full, n_gap)
+    plants = [{"wall": i, **p} for i, w in enumerate(done) for p in (w.result.plants if w.result else [])]
+    return {"format": CANOPY_FORMAT, "cdi": total.cdi, "gap_fraction": total.gap_fraction, "n_canopy": total.n_canopy,
+            "n_full": total.n_full, "n_gap": total.n_gap,
+            "walls": [{"frames": [w.frames[0], w.frames[-1]], "ground_z": w.ground_z,
+                       **(w.result.to_dict() if w.result else {})} for w in done],
+            "plants": plants,
+            "skipped": [{"frames": [w.frames[0], w.frames[-1]], "reason": w.reason} for w in walls if w.result is None],
+            "config": to_dict(cfg)}
+
+
+def _planting_layout(run_dir: Path) -> tuple[NDArrayF | None, npt.NDArray[np.int64] | None]:
+    """Plant positions (P,3) and ids from the run's ``world.json`` (the planting layout), if any."""
+    p = run_dir / "world.json"
+    if not p.is_file():
+        return None, None
+    doc = json.loads(p.read_text())
+    plants = np.asarray(doc.get("plants", []), dtype=np.float64).reshape(-1, 3)
+    if not len(plants):
+        return None, None
+    return plants, np.arange(len(plants), dtype=np.int64)
+
+
+def assess_cloud_file(path: str | Path, config: CanopyConfig | None = None, ground_z: float | None = None
+                      ) -> CanopyResult:
+    """``fieldgraph canopy CLOUD``: the canopy of one coloured, registered cloud file (one wall)."""
+    cloud = load_cloud(path)
+    if cloud.colors is None:
+        raise DatasetError(f"{path}: the cloud has no colours; canopy separation needs RGB per point")
+    return assess_canopy(cloud, config, ground_z=ground_z)
+
+
+def evaluate_against_truth(run_dir: Path, result: MapResult) -> dict[str, Any] | None:
+    """For a simulated run (``scene.json`` + ``capture.json`` or ``sim.json``): map- and mesh-to-truth
+    distances (RMS, m) against the scene's mesh. None for a real run."""
+    scene = _scene_of(run_dir)
+    if scene is None:
+        return None
+    o3d = open3d()
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.core.Tensor(scene.vertices), o3d.core.Tensor(scene.triangles))
+    out: dict[str, Any] = {}
+    if result.map_cloud is not None and len(result.map_cloud):
+        d = rc.compute_distance(o3d.core.Tensor(result.map_cloud.points.astype(np.float32))).numpy()
+        out["map_rms_m"] = float(np.sqrt(np.mean(d**2)))
+        out["map_median_m"] = float(np.median(d))
+    if result.mesh is not None and result.mesh.n_triangles:
+        m = result.mesh.to_o3d()
+        pts = np.asarray(m.sample_points_uniformly(min(200000, 20 * result.mesh.n_triangles)).points)
+        d = rc.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
+        out["mesh_rms_m"] = float(np.sqrt(np.mean(d**2)))
+        out["mesh_median_m"] = float(np.median(d))
+    if result.registration is not None and (run_dir / "groundtruth.tum").is_file():
+        gt = Trajectory.read(run_dir / "groundtruth.tum")
+        T_bc = RunFolder(run_dir).rig.cameras[result.report["camera"]].T_base_cam
+        stamps = np.array([f.stamp for f in result.frames])
+        T_gt = gt.interpolate(np.clip(stamps, gt.stamps[0], gt.stamps[-1])).poses @ T_bc
+        for name, T in (("seed", result.registration.T_seed), ("registered", result.registration.T_world_cam)):
+            err = np.linalg.norm(T[:, :3, 3] - T_gt[:, :3, 3], axis=1)
+            out[f"camera_{name}_rms_m"] = float(np.sqrt(np.mean(err**2)))
+    return out
+
+
+def _scene_of(run_dir: Path) -> Any:
+    """The mesh scene of a simulated run, rebuilt from its world and scene config (None if real)."""
+    from eval.scene import build_scene, scene_config_from_dict
+    from eval.world import World
+
+    sp, wp = run_dir / "scene.json", run_dir / "world.json"
+    if not (sp.is_file() and wp.is_file()):
+        return None
+    doc = json.loads(sp.read_text())
+    world = World.load_json(wp)
+    return build_scene(world, scene_config_from_dict(doc["config"]), int(doc["seed"]))
