@@ -108,9 +108,10 @@ class ReconstructConfig:
     """Fewest points meshed; fewer give an empty mesh (count)."""
     keyframe_every: int = 5
     """Every n-th frame is a keyframe: texture source and, for ``keyframes`` fusion, meshed (frames)."""
-    colour_every: int = 1
-    """Every n-th frame lends its colour to the vertices (all of them by default: ~25 views of each point
-    average the sensor noise out); textures come from the keyframes only (frames)."""
+    colour_every: int = 2
+    """Every n-th frame lends its colour to the vertices (~12 views of each point average the sensor noise
+    out; every frame: MAE 0.03 lower, texture stage 2x the time, bench/reconstruct.py); textures come from
+    the keyframes only (frames)."""
     occlusion_test: bool = True
     """A frame colours a vertex only where the vertex's depth matches the frame's depth image."""
     depth_tol_m: float = 0.02
