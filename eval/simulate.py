@@ -252,8 +252,9 @@ class SimConfig:
     """cam_front (left optical centre) in base, metres; looks along base +x."""
     cam_rear_xyz_m: tuple[float, float, float] = (-0.45, -0.06, 0.65)
     """cam_rear (left optical centre) in base, metres; looks along base -x."""
-    cam_side_xyz_m: tuple[float, float, float] = (0.0, 0.30, 0.80)
-    """cam_side (RGB-D) in base, metres; looks along base +y at the canopy on the left."""
+    cam_side_xyz_m: tuple[float, float, float] = (0.0, 0.30, 1.40)
+    """cam_side (RGB-D) in base, metres; looks along base +y at the canopy on the left (on a mast at
+    1.4 m, so at 0.95 m from the row it sees the whole 0.9-1.9 m leaf wall)."""
     stereo_baseline_m: float = 0.12
     """Stereo baseline of cam_front and cam_rear, metres."""
     gnss: GnssConfig = field(default_factory=GnssConfig)

@@ -103,6 +103,8 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--vo", choices=["sim", "images"], default="sim",
                    help="camera odometry: simulated (sim, the default block) or stereo VO on rendered images "
                         "(images: a smaller block, rendered once and cached; see docs/cli.md)")
+    d.add_argument("--no-mapping", action="store_true",
+                   help="skip the mapping stage (side camera rendered over 12 m of the first corridor, then reconstruct)")
     return p
 
 

@@ -128,14 +128,77 @@ def images_setup() -> tuple[Any, Any]:
     return block, sim
 
 
+def _row_window(run_dir: Path, length_m: float, start_m: float = 4.0) -> tuple[float, float]:
+    """Start and end stamps (s) of the first straight pass along corridor 0, ``start_m`` into the row,
+    ``length_m`` long (the ground truth says where the robot is)."""
+    import numpy as np
+
+    from eval.world import World
+    from slam.errors import DatasetError
+    from slam.trajectory import Trajectory
+
+    world = World.load_json(run_dir / "world.json")
+    gt = Trajectory.read(run_dir / "groundtruth.tum")
+    uvw = world.to_block(gt.positions)
+    heading = gt.poses[:, :3, 0] @ world.T_world_block[:3, 0]
+    S = world.config.row_spacing_m
+    inside = (uvw[:, 1] > 0) & (uvw[:, 1] < S) & (heading > 0.99)
+    sel = np.flatnonzero(inside & (uvw[:, 0] >= start_m) & (uvw[:, 0] <= start_m + length_m))
+    if not len(sel):
+        raise DatasetError(f"{run_dir}: the robot never drives {start_m}..{start_m + length_m} m along corridor 0")
+    k = sel[: int(np.argmax(np.diff(sel) > 1)) + 1] if np.any(np.diff(sel) > 1) else sel
+    return float(gt.stamps[k[0]]), float(gt.stamps[k[-1]])
+
+
+def run_mapping(out: Path, preset: str, seed: int, length_m: float = 12.0, rate_hz: float = 2.0,
+                log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
+    """The mapping stage of the demo: the side RGB-D camera rendered at ``rate_hz`` over ``length_m``
+    of the first corridor of the ``preset`` run, then ``fieldgraph reconstruct`` on that run's
+    optimized trajectory (``out/<preset>/trajectory.tum``) into ``out/<preset>/mapping``."""
+    import os
+
+    from eval.render_run import RenderConfig, render_run
+    from eval.scene import SceneConfig, build_scene
+    from eval.world import World
+    from fieldgraph.map_pipeline import MapConfig, MapPipeline, evaluate_against_truth
+    from slam.camera import Rig
+    from slam.trajectory import Trajectory
+
+    t0 = time.perf_counter()
+    run_dir = out / "runs" / preset
+    world = World.load_json(run_dir / "world.json")
+    gt = Trajectory.read(run_dir / "groundtruth.tum")
+    a, b = _row_window(run_dir, length_m)
+    window = gt[(gt.stamps >= a) & (gt.stamps <= b)]
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "fieldgraph" / "render"
+    scene = build_scene(world, SceneConfig(), seed)
+    rcfg = RenderConfig(rate_hz=rate_hz, cameras=("cam_side",), cache_dir=str(cache))
+    summary = render_run(run_dir, world, scene, Rig.load(run_dir / "rig.yaml"), window, {}, rcfg, seed)
+    t_render = time.perf_counter() - t0
+    cfg = MapConfig(rerun=True, html=False)
+    pipe = MapPipeline(run_dir, out / preset / "trajectory.tum", cfg)
+    result = pipe.run()
+    ev = evaluate_against_truth(run_dir, result) or {}
+    pipe.write(out / preset / "mapping", result, ev)
+    rep = result.report
+    rep["render_s"] = t_render
+    rep["render_frames"] = summary.n_frames
+    log(f"{preset} mapping: {summary.n_frames} side frames over {length_m:.0f} m, CDI {rep['canopy']['cdi']:.3f}, "
+        f"mesh {ev.get('mesh_rms_m', float('nan')) * 1000:.1f} mm RMS to the truth "
+        f"({time.perf_counter() - t0:.1f} s)")
+    return {"report": rep, "result": result}
+
+
 def run_demo(out: Path, presets: Sequence[str], seed: int = 0, config: OptimizeConfig | None = None,
-             log: Callable[[str], None] = lambda s: None, tags: str = "gated", vo: str = "sim") -> dict[str, Any]:
+             log: Callable[[str], None] = lambda s: None, tags: str = "gated", vo: str = "sim",
+             mapping: bool = True) -> dict[str, Any]:
     """Simulate, optimize, evaluate and report every preset into ``out``; returns the summary.
 
     The robot stops and servoes at the tags it passes; ``tags`` (none|ungated|gated) picks how the
     fused graph uses their sightings, and the ``net`` preset also gets the odometry + tags ablation.
     ``vo="images"`` renders the camera images of a smaller block (:func:`images_setup`) and runs the
-    stereo VO on them instead of using the simulated odometry.
+    stereo VO on them instead of using the simulated odometry. ``mapping``: then map a stretch of the
+    first preset's first corridor with the side camera on its optimized trajectory (:func:`run_mapping`).
     """
     from dataclasses import replace
 
@@ -174,10 +237,23 @@ def run_demo(out: Path, presets: Sequence[str], seed: int = 0, config: OptimizeC
         arts.append(pipe.artifacts(rep))
         log(f"{preset}: fused ATE {_ate(rep, 'fused_batch'):.4f} m ({time.perf_counter() - t0:.1f} s)")
     checks = acceptance(reports)
+    mapped = None
+    if mapping and presets:
+        mapped = run_mapping(out, presets[0], seed, log=log)
+        ev = mapped["report"].get("evaluation") or {}
+        # ICP cannot undo the trajectory's absolute error (the map is built on it); what it must do is
+        # bring the frames closer to the truth than their trajectory seeds, never farther
+        cs, cr = ev.get("camera_seed_rms_m", float("nan")), ev.get("camera_registered_rms_m", float("nan"))
+        checks[f"{presets[0]}: mapping, registered camera RMS vs trajectory seed (m)"] = {
+            "value": cr, "target": f"<= seed {cs:.4f}", "pass": bool(cr <= cs)}
     summary = {"seed": seed, "presets": list(presets), "vo": vo, "acceptance": checks,
                "total_time_s": time.perf_counter() - t_all, "reports": reports}
+    if mapped is not None:
+        summary["mapping"] = mapped["report"]
     write_json(out / "report.json", summary)
     if arts:
         arts[0] = {**arts[0], "summary": checks, "tag_error": _tag_error_data()}
+        if mapped is not None:
+            arts[0]["mapping"] = mapped
         report_mod.write_html(out / "report.html", arts)
     return {"table": format_table(reports, checks), "values": [c["value"] for c in checks.values()], **summary}

@@ -95,6 +95,11 @@ def write_html(path: Path, runs: list[dict[str, Any]]) -> None:
         body.append('<p class="note">No runs.</p>')
     for n, (run, title) in enumerate(zip(runs, titles)):
         body.append(_run_section(n, title, run))
+    mapping = runs[0].get("mapping") if runs else None
+    if isinstance(mapping, Mapping):
+        from fieldgraph.map_report import mapping_section
+
+        body.append(mapping_section(mapping["report"], mapping["result"].walls))
     tag_error = runs[0].get("tag_error") if runs else None
     if isinstance(tag_error, Mapping) and tag_error.get("cells"):
         body.append(_tag_error_section(tag_error))
