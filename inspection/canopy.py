@@ -60,11 +60,13 @@ class CanopyError(FieldgraphError):
 class SeparationConfig:
     """Which points are canopy: colour thresholds (sRGB in [0, 1]) and the wall's extent."""
 
-    hue_deg: tuple[float, float] = (55.0, 170.0)
-    """Hue band of leaves, degrees (yellow-green to cyan-green; red 0, green 120, blue 240)."""
-    min_chroma: float = 0.03
+    hue_deg: tuple[float, float] = (40.0, 185.0)
+    """Hue band of leaves, degrees (red 0, green 120, blue 240): sunlit leaves turn yellow-green (40-60)
+    and sky reflections on a leaf cyan (170-185). Chosen on 6 of the 12 labelled real vineyard images
+    of bench/canopy_real.py and checked on the other 6."""
+    min_chroma: float = 0.02
     """Minimum ``max(rgb) - min(rgb)``: below it a pixel is grey and its hue is noise."""
-    min_green_chromaticity: float = 0.36
+    min_green_chromaticity: float = 0.34
     """Minimum ``g / (r + g + b)`` (0.333 for grey): green must dominate, whatever the brightness."""
     min_height_m: float | None = 0.3
     """Drop points lower than this above the ground (grass, weeds), metres; None: keep all."""

@@ -128,3 +128,18 @@ def test_bad_input_raises() -> None:
         canopy_config_from_dict({"alpha": 0.5})
     cfg = canopy_config_from_dict({"alpha_m": 0.5, "separation": {"hue_deg": [60, 160], "slab_m": None}})
     assert cfg.alpha_m == 0.5 and cfg.separation.hue_deg == (60.0, 160.0) and cfg.separation.slab_m is None
+
+
+def test_separation_on_real_vineyard_images_matches_the_labels(data_dir) -> None:  # type: ignore[no-untyped-def]
+    import cv2
+
+    root = data_dir / "ecsd_vineyard_rgbd"
+    ious = []
+    for img_p in sorted((root / "Images").glob("*.png"))[1::2]:  # the held-out half (thresholds chosen on the other)
+        rgb = cv2.cvtColor(cv2.imread(str(img_p)), cv2.COLOR_BGR2RGB)[::4, ::4].astype(np.float64) / 255.0
+        lab = cv2.imread(str(root / "Labels" / img_p.name))[::4, ::4]
+        truth = (lab[..., 1] > 200) & (lab[..., 0] < 50) & (lab[..., 2] < 50)
+        ours = green_mask(rgb.reshape(-1, 3)).reshape(truth.shape)
+        ious.append((ours & truth).sum() / (ours | truth).sum())
+    assert len(ious) == 6
+    assert np.mean(ious) > 0.7 and min(ious) > 0.4
