@@ -1,0 +1,89 @@
+"""``fieldgraph reconstruct`` and ``fieldgraph canopy`` end to end on a short rendered side-camera pass."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fieldgraph.cli import main
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from eval.row_capture import CaptureConfig, capture_row
+
+    run = tmp_path_factory.mktemp("capture") / "run"
+    # 1 m of row at 0.5 m/s and 4 Hz: 9 frames, 320x240 (fast); the drifted trajectory.tum beside it
+    capture_row(run, CaptureConfig(length_m=1.0, speed_mps=0.5, rate_hz=4.0, camera=(320, 240, 192.5)), seed=1,
+                n_workers=1)
+    return run
+
+
+def test_reconstruct_writes_every_output(capture: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    assert main(["-q", "reconstruct", str(capture), "-o", str(out)]) == 0
+    for name in ("map.ply", "mesh.ply", "mesh.glb", "canopy.json", "report.json", "report.html", "recording.rrd",
+                 "map_config.yaml"):
+        assert (out / name).is_file(), name
+    rep = json.loads((out / "report.json").read_text())["mapping"]
+    assert rep["n_frames"] == 9
+    assert rep["register"]["method"] == "trajectory" and len(rep["register"]["frames"]) == 9
+    assert rep["reconstruct"]["triangles"] > 1000
+    assert set(rep["seconds"]) >= {"load", "enhance", "register", "reconstruct", "canopy", "write"}
+    # a simulated run is evaluated against its scene: the map lies on the true surface within centimetres
+    ev = rep["evaluation"]
+    assert ev["map_median_m"] < 0.02 and ev["mesh_median_m"] < 0.02
+    can = json.loads((out / "canopy.json").read_text())
+    assert can["format"] == "fieldgraph.canopy/1"
+    assert len(can["walls"]) == 1 and 0.0 < can["cdi"] < 1.0
+    assert can["n_full"] >= can["n_gap"] > 0
+    assert can["plants"], "the planting layout of world.json gives per-plant values"
+    from rerun.chunk import RrdReader
+
+    paths = {c.entity_path for c in RrdReader(out / "recording.rrd").stream()}
+    assert {"/world/map", "/world/mesh", "/world/cam_side/path", "/world/canopy/wall_0/gaps"} <= paths
+
+
+def test_canopy_of_a_run_and_of_a_cloud_file(capture: Path, tmp_path: Path) -> None:
+    out = tmp_path / "can"
+    assert main(["-q", "canopy", str(capture), "-o", str(out), "--no-rerun"]) == 0
+    run_doc = json.loads((out / "canopy.json").read_text())
+    assert not (out / "mesh.ply").exists()
+    # the canopy of the fused map as a cloud file: one wall, a figure
+    assert main(["-q", "canopy", str(out / "map.ply"), "-o", str(tmp_path / "cloud")]) == 0
+    doc = json.loads((tmp_path / "cloud" / "canopy.json").read_text())
+    assert (tmp_path / "cloud" / "canopy.png").is_file()
+    assert 0.0 < doc["cdi"] < 1.0 and len(doc["walls"]) == 1
+    # the 1 cm map is coarser than the 5 mm canopy cloud, but sees the same wall
+    assert abs(doc["cdi"] - run_doc["cdi"]) < 0.25
+
+
+def test_registration_methods(capture: Path, tmp_path: Path) -> None:
+    docs = {}
+    for method in ("none", "icp"):
+        out = tmp_path / method
+        assert main(["-q", "reconstruct", str(capture), "-o", str(out), "--register", method, "--no-rerun"]) == 0
+        docs[method] = json.loads((out / "report.json").read_text())["mapping"]
+    assert docs["none"]["register"]["n_accepted"] == 0
+    assert docs["icp"]["register"]["n_accepted"] == 8  # every scan but the first
+    assert np.isfinite(docs["icp"]["evaluation"]["camera_registered_rms_m"])
+
+
+def test_bad_input_is_one_line_and_status_2(capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["reconstruct", str(tmp_path), "-o", str(tmp_path / "o")]) == 2
+    assert "not a run folder" in capsys.readouterr().err
+    assert main(["reconstruct", str(capture), "-o", str(tmp_path / "o"), "--trajectory", str(tmp_path / "x.tum")]) == 2
+    assert "no such trajectory" in capsys.readouterr().err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("canopy:\n  alpha: 0.5\n")
+    assert main(["canopy", str(capture), "-o", str(tmp_path / "o"), "--config", str(bad)]) == 2
+    assert "alpha" in capsys.readouterr().err
+    gray = tmp_path / "gray.ply"
+    gray.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+                    "end_header\n0 0 0\n1 0 0\n0 1 0\n")
+    assert main(["canopy", str(gray), "-o", str(tmp_path / "o")]) == 2
+    assert "no colours" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
