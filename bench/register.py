@@ -9,6 +9,8 @@
    - ``trajectory`` (ours): those poses refined by tiered KISS-ICP with the acceptance test,
    - ``trajectory+project``: the same with degenerate scans corrected along their well-conditioned
      directions only,
+   - ``trajectory, relative seeds``: ours with ``seed_mode="relative"`` (the trajectory's motion since
+     the previous scan as the initial guess and fallback, instead of its absolute pose),
    - ``trajectory, KISS tiers only``: ours without the point-to-plane polish after the KISS-ICP tiers,
    - ``icp``: tiered ICP frame-to-map chaining from the first trajectory pose and first motion (the
      paper's method, on our tiers), and the same with KISS-ICP tiers only,
@@ -131,7 +133,10 @@ def o3d_paper(scans: list[Cloud], T_seed: np.ndarray) -> tuple[np.ndarray, Cloud
 
     Started like our ``icp`` method (first pose and first motion from ``T_seed``); each scan is
     registered against the fused map cropped to 3 m around its predicted camera position (the same
-    local map radius as ours: only the run time differs from using the whole map)."""
+    local map radius as ours: only the run time differs from using the whole map). A scan with no
+    map around its prediction, or whose ICP result lies more than 1 m from it (diverged; without this
+    the chain flies off and the map's extent overflows Open3D's voxel grid), keeps the prediction and
+    is counted as lost."""
     o3d = open3d()
     reg = o3d.pipelines.registration
     stages = [f * VOXEL_M for f in (40.0, 4.0, 0.4, 0.036)]
@@ -155,7 +160,10 @@ def o3d_paper(scans: list[Cloud], T_seed: np.ndarray) -> tuple[np.ndarray, Cloud
                                            reg.ICPConvergenceCriteria(max_iteration=30))
                 cur = np.asarray(res.transformation)
             assert res is not None
-            if res.inlier_rmse > 0.021:  # the published gate, at the finest stage
+            if np.linalg.norm(cur[:3, 3] - guess[:3, 3]) > 1.0:  # diverged (beyond any stage's reach)
+                lost += 1
+                cur = guess
+            elif res.inlier_rmse > 0.021:  # the published gate, at the finest stage
                 rejected += 1
                 cur = guess
         T[k] = cur
@@ -198,11 +206,13 @@ def run_row(out: Path, reuse: bool, seeds: str = "drift") -> dict[str, Any]:
     methods = [("none", RegisterConfig(method="none")),
                ("trajectory (ours)", RegisterConfig(method="trajectory")),
                ("trajectory+project", RegisterConfig(method="trajectory", degenerate="project")),
+               ("trajectory, relative seeds", RegisterConfig(method="trajectory", seed_mode="relative")),
                ("trajectory, KISS tiers only", RegisterConfig(method="trajectory", plane_iterations=0)),
                ("icp (paper's chaining)", RegisterConfig(method="icp")),
                ("icp, KISS tiers only", RegisterConfig(method="icp", plane_iterations=0))]
     if seeds == "rtk":
-        methods = [m for m in methods if m[0] in ("none", "trajectory (ours)", "icp (paper's chaining)")]
+        methods = [m for m in methods if m[0] in ("none", "trajectory (ours)", "trajectory, relative seeds",
+                                                  "icp (paper's chaining)")]
     for name, cfg in methods:
         reg, fused = register_scans(scans, T_seed, cfg)
         d = reg.as_dict()

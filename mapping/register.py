@@ -39,6 +39,8 @@ frames (7 m) where the polished chain drifted 5 mm (bench/register.py prints bot
   its length and a frame step longer than the coarsest distance, a chain started at zero velocity
   never starts moving, every scan lands on the first). Every result is kept (the published gate never
   fired); fitness / RMSE / degeneracy are still measured and reported.
+  With ``seed_mode="relative"`` scan k starts instead at the previous final pose moved by the
+  trajectory's own motion between the two scans (the trajectory as odometry prior, not as anchor).
 - ``none``: the seeds as they are.
 
 The fused map is every scan in its final pose, voxel-downsampled (colours and normals averaged).
@@ -69,6 +71,7 @@ NDArrayF = npt.NDArray[np.float64]
 NDArrayB = npt.NDArray[np.bool_]
 RegisterMethod = Literal["trajectory", "icp", "none"]
 DegeneratePolicy = Literal["seed", "project"]
+SeedMode = Literal["absolute", "relative"]
 REGISTRATION_FORMAT = "fieldgraph.registration/1"
 
 
@@ -108,6 +111,12 @@ class RegisterConfig:
     degeneracy_min_eig: float = 0.01
     """A scan is degenerate when the smallest eigenvalue of its normalized point-to-plane normal
     equations (unitless; 1/3 for evenly spread normals, 0 for a plane) is below this."""
+    seed_mode: SeedMode = "absolute"
+    """``trajectory`` method: scan k starts at ``T_seed[k]`` (``absolute``: the map stays anchored to the
+    trajectory; a corrected scan is pulled back wherever ICP and trajectory disagree by more than
+    the correction bound) or at ``T[k-1] @ inv(T_seed[k-1]) @ T_seed[k]`` (``relative``: the
+    trajectory's motion since the previous scan, applied to its final pose; the map follows ICP
+    and drifts as the chain does, a rejected scan costs one step of trajectory error)."""
     degenerate: DegeneratePolicy = "seed"
     """What a degenerate scan keeps: ``seed`` (all of it) or ``project`` (the ICP correction along the
     well-conditioned directions only)."""
@@ -124,6 +133,9 @@ class RegisterConfig:
         if self.method not in typing.get_args(RegisterMethod):
             raise ConfigError(f"{w}: method must be one of {'|'.join(typing.get_args(RegisterMethod))}, "
                               f"got {self.method!r}")
+        if self.seed_mode not in typing.get_args(SeedMode):
+            raise ConfigError(f"{w}: seed_mode must be one of {'|'.join(typing.get_args(SeedMode))}, "
+                              f"got {self.seed_mode!r}")
         if self.degenerate not in typing.get_args(DegeneratePolicy):
             raise ConfigError(f"{w}: degenerate must be one of {'|'.join(typing.get_args(DegeneratePolicy))}, "
                               f"got {self.degenerate!r}")
@@ -488,7 +500,8 @@ class Registration:
     T_world_cam: NDArrayF
     """(N,4,4) final poses."""
     T_seed: NDArrayF
-    """(N,4,4) initial guesses (trajectory poses; for ``icp`` the constant-velocity predictions)."""
+    """(N,4,4) initial guesses: the trajectory poses (``seed_mode="relative"``: the trajectory's motion
+    applied to the previous final pose; ``icp``: the constant-velocity predictions)."""
     accepted: NDArrayB
     """(N,) the ICP result was kept (wholly, or along some directions for a projected degenerate scan)."""
     moved_m: NDArrayF
@@ -606,7 +619,10 @@ def register_scans(scans_cam: list[Cloud], T_seed: NDArrayF | None, config: Regi
             normals = scan.normals if scan.normals is not None else estimate_normals(scan.points, cfg.normal_neighbours)
             if cfg.method == "trajectory":
                 assert seeds is not None
-                guess = seeds[k]
+                if cfg.seed_mode == "relative" and k > 0:
+                    guess = T_out[k - 1] @ se3.inv(seeds[k - 1]) @ seeds[k]
+                else:
+                    guess = seeds[k]
             elif k == 0:
                 guess = seeds[0] if seeds is not None else np.eye(4)
             elif k == 1:  # no velocity yet: the trajectory's first motion, or none

@@ -139,6 +139,13 @@ def test_trajectory_method_corrects_noisy_seeds() -> None:
     seed_err = np.linalg.norm(T_seed[:, :3, 3] - T_gt[:, :3, 3], axis=1)
     assert reg.accepted[1:].all(), reg.reasons
     assert err.max() < 0.01 < seed_err.max()
+    # relative seeds carry two poses' noise; in this sparse box world a 5 cm start slides to the
+    # neighbouring box, so the relative mode gets seeds of 5 mm noise per axis (the row bench: 2 cm)
+    T_rel = T_gt.copy()
+    T_rel[1:, :3, 3] += rng.normal(0.0, 0.005, (len(T_gt) - 1, 3))
+    rel, _ = register_scans(scans, T_rel, RegisterConfig(method="trajectory", seed_mode="relative"))
+    assert rel.accepted[1:].all(), rel.reasons
+    assert np.linalg.norm(rel.T_world_cam[:, :3, 3] - T_gt[:, :3, 3], axis=1).max() < 0.01
     none, _ = register_scans(scans, T_seed, RegisterConfig(method="none"))
     np.testing.assert_allclose(none.T_world_cam, T_seed)
     assert not none.accepted.any()
@@ -151,6 +158,8 @@ def test_config_validation() -> None:
         RegisterConfig(fitness_min=0.0)
     with pytest.raises(ConfigError, match="method"):
         RegisterConfig(method="kiss")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="seed_mode"):
+        RegisterConfig(seed_mode="chained")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="voxel_size_m"):
         RegisterConfig(voxel_size_m=0.05)
     with pytest.raises(ConfigError, match="mapping.register: unknown key.*rmse_max"):
