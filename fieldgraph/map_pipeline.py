@@ -51,6 +51,9 @@ class MapConfig:
     """The RGB-D camera whose frames are mapped."""
     every: int = 1
     """Use every n-th frame (frames)."""
+    stride: int = 2
+    """Pixel stride of the back-projection for enhancement, registration and the mesh (px): 2 keeps
+    points ~2.5 mm apart at 1 m, finer than the 1 cm voxels they are merged into."""
     enhance: EnhanceConfig = field(default_factory=EnhanceConfig)
     """Per-frame point-cloud enhancement (docs/mapping.md)."""
     register: RegisterConfig = field(default_factory=RegisterConfig)
@@ -80,8 +83,8 @@ class MapConfig:
     """Write ``report.html``."""
 
     def __post_init__(self) -> None:
-        if self.every < 1 or self.canopy_stride < 1 or self.min_wall_frames < 1:
-            raise ConfigError("map: every, canopy_stride and min_wall_frames must be >= 1")
+        if self.every < 1 or self.stride < 1 or self.canopy_stride < 1 or self.min_wall_frames < 1:
+            raise ConfigError("map: every, stride, canopy_stride and min_wall_frames must be >= 1")
         for name in ("canopy_voxel_m", "canopy_depth_max_m", "wall_angle_deg", "wall_jump_m"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"map: {name} must be > 0, got {getattr(self, name)}")
@@ -203,7 +206,8 @@ class MapPipeline:
     def _enhance(self, frames: list[PosedRgbd]) -> tuple[list[Cloud], list[EnhanceReport]]:
         scans, reports = [], []
         for k, f in enumerate(frames):
-            cloud, rep = enhance(rgbd_to_cloud(f.rgb, f.depth_m, f.camera), self.config.enhance, np.zeros(3))
+            cloud, rep = enhance(rgbd_to_cloud(f.rgb, f.depth_m, f.camera, stride=self.config.stride),
+                                 self.config.enhance, np.zeros(3))
             scans.append(cloud)
             reports.append(rep)
             self._tick("enhance", k + 1, len(frames))
@@ -216,7 +220,13 @@ class MapPipeline:
 
     def _reconstruct(self, frames: list[PosedRgbd], reg: Registration, map_cloud: Cloud
                      ) -> tuple[TexturedMesh, dict[str, Any]]:
-        mesh, stats = reconstruct(frames, reg.T_world_cam, self.config.reconstruct, map_cloud=map_cloud,
+        # the mesh is built at its own (coarser) voxel: the 1 cm map merged to reconstruct.voxel_m
+        vox = self.config.reconstruct.voxel_m
+        coarse = Cloud.from_o3d(map_cloud.to_o3d().voxel_down_sample(vox)) if len(map_cloud) else map_cloud
+        if coarse.normals is not None:
+            n = np.linalg.norm(coarse.normals, axis=1, keepdims=True)
+            coarse.normals = np.divide(coarse.normals, n, out=np.zeros_like(coarse.normals), where=n > 0)
+        mesh, stats = reconstruct(frames, reg.T_world_cam, self.config.reconstruct, map_cloud=coarse,
                                   progress=lambda stage, k, n: self._tick(stage, k, n))
         stats.pop("map_cloud", None)
         return mesh, stats
