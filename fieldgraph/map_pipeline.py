@@ -28,7 +28,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from inspection.canopy import CANOPY_FORMAT, CanopyConfig, CanopyError, CanopyResult, CanopyStats, assess_canopy
+from inspection.canopy import (
+    CANOPY_FORMAT,
+    CanopyConfig,
+    CanopyError,
+    CanopyResult,
+    CanopyStats,
+    assess_canopy,
+    green_mask,
+)
 from mapping.cloud import Cloud, load_cloud, rgbd_to_cloud
 from mapping.enhance import EnhanceConfig, EnhanceReport, enhance
 from mapping.frames import PosedRgbd, posed_rgbd
@@ -326,13 +334,21 @@ class MapPipeline:
 
 
 def canopy_cloud(frames: list[PosedRgbd], T_world_cam: NDArrayF, cfg: MapConfig) -> Cloud:
-    """The frames' points in the world (registered poses), fused at ``cfg.canopy_voxel_m``."""
-    o3d = open3d()
-    pc = o3d.geometry.PointCloud()
+    """The frames' leaf-green points in the world (registered poses), fused at ``cfg.canopy_voxel_m``.
+
+    Only points that pass the canopy's colour test are kept (the assessment uses no other), merged in
+    one voxel pass."""
+    parts = []
     for f, T in zip(frames, T_world_cam):
         c = rgbd_to_cloud(f.rgb, f.depth_m, f.camera, depth_max_m=cfg.canopy_depth_max_m, stride=cfg.canopy_stride)
-        pc += c.transformed(T).to_o3d().voxel_down_sample(cfg.canopy_voxel_m)
-    return Cloud.from_o3d(pc.voxel_down_sample(cfg.canopy_voxel_m))
+        if c.colors is None or not len(c):
+            continue
+        c = c.select(np.flatnonzero(green_mask(c.colors, cfg.canopy.separation)))
+        parts.append(c.transformed(T))
+    fused = Cloud.concat(parts)
+    if not len(fused):
+        return Cloud(np.zeros((0, 3)), np.zeros((0, 3)))
+    return Cloud.from_o3d(fused.to_o3d().voxel_down_sample(cfg.canopy_voxel_m))
 
 
 def canopy_doc(walls: list[Wall], cfg: CanopyConfig) -> dict[str, Any]:
