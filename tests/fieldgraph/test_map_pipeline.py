@@ -87,3 +87,25 @@ def test_bad_input_is_one_line_and_status_2(capture: Path, tmp_path: Path, capsy
     assert main(["canopy", str(gray), "-o", str(tmp_path / "o")]) == 2
     assert "no colours" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_split_walls_one_per_pass() -> None:
+    from fieldgraph.map_pipeline import split_walls
+    from slam import se3
+
+    R_left = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # optical z along base +y
+    poses = []
+    for k in range(20):  # up the row, looking left (+y)
+        poses.append(se3.make_T(R_left, (0.5 * k, 0.0, 1.4)))
+    for k in range(8):  # a U-turn: the view sweeps round
+        yaw = np.pi * (k + 1) / 9
+        poses.append(se3.make_T(se3.rpy_to_R(0.0, 0.0, yaw) @ R_left, (10.0, 1.0, 1.4)))
+    for k in range(20):  # back down, looking the other way (-y)
+        poses.append(se3.make_T(se3.rpy_to_R(0.0, 0.0, np.pi) @ R_left, (10.0 - 0.5 * k, 2.5, 1.4)))
+    groups = split_walls(np.stack(poses), 30.0, 2.0)
+    sizes = [len(g) for g in groups]
+    assert sizes[0] in (20, 21) and sizes[-1] >= 19  # a turn frame within 30 deg joins its wall
+    assert sum(sizes) == 48 and all(s <= 8 for s in sizes[1:-1])
+    # a jump (a gap in the recording) also starts a new wall
+    jump = np.stack(poses[:10] + [se3.make_T(R_left, (30.0, 0.0, 1.4))])
+    assert [len(g) for g in split_walls(jump, 30.0, 2.0)] == [10, 1]
