@@ -385,7 +385,7 @@ def tiered_icp(source_points: NDArrayF, map_: TieredMap | Cloud | NDArrayF, T_in
     ``plane_iterations`` > 0 adds a point-to-plane polish at the finest distance after the KISS-ICP
     tiers (:func:`_point_to_plane`).
     """
-    from kiss_icp.registration import Registration
+    from kiss_icp.registration import Registration as KissRegistration
 
     d = tuple(float(x) for x in distances_m)
     if not d or any(b >= a for a, b in zip(d, d[1:])) or d[-1] <= 0:
@@ -409,8 +409,8 @@ def tiered_icp(source_points: NDArrayF, map_: TieredMap | Cloud | NDArrayF, T_in
         tmap.add(pts)
     if tmap.empty():
         raise DatasetError("tiered_icp: the map is empty; add a scan before registering against it")
-    reg = Registration(max_num_iterations=max_iterations, convergence_criterion=convergence,
-                       max_num_threads=max_threads)
+    reg = KissRegistration(max_num_iterations=max_iterations, convergence_criterion=convergence,
+                           max_num_threads=max_threads)
     tier_poses = []
     for dist, vox, m in zip(d, tmap.voxels_m, tmap.maps):
         src_t = _voxel_down(src, vox)
