@@ -160,7 +160,7 @@ def o3d_paper(scans: list[Cloud], T_seed: np.ndarray) -> tuple[np.ndarray, Cloud
                                            reg.ICPConvergenceCriteria(max_iteration=30))
                 cur = np.asarray(res.transformation)
             assert res is not None
-            if np.linalg.norm(cur[:3, 3] - guess[:3, 3]) > 1.0:  # diverged (beyond any stage's reach)
+            if not np.all(np.isfinite(cur)) or np.linalg.norm(cur[:3, 3] - guess[:3, 3]) > 1.0:  # diverged
                 lost += 1
                 cur = guess
             elif res.inlier_rmse > 0.021:  # the published gate, at the finest stage
@@ -223,8 +223,11 @@ def run_row(out: Path, reuse: bool, seeds: str = "drift") -> dict[str, Any]:
                 "fitness_median": float(np.nanmedian(reg.fitness)) if np.isfinite(reg.fitness).any() else None,
                 "rmse_median_m": float(np.nanmedian(reg.rmse)) if np.isfinite(reg.rmse).any() else None})
     if seeds == "drift":
-        T, fused, rej, lost, secs = o3d_paper(scans, T_seed)
-        record("o3d-paper (P2Plane, 4 stages)", T, fused, secs, len(scans) - 1 - rej - lost, rej, {"lost": lost})
+        try:
+            T, fused, rej, lost, secs = o3d_paper(scans, T_seed)
+            record("o3d-paper (P2Plane, 4 stages)", T, fused, secs, len(scans) - 1 - rej - lost, rej, {"lost": lost})
+        except RuntimeError as e:  # Open3D gives up on a map that has flown apart
+            print(f"o3d-paper: failed ({str(e).splitlines()[0][:200]})", file=sys.stderr, flush=True)
     return {"seeds": seeds, "seed_error": pose_error(T_seed, T_gt), "n_frames": len(scans), "render_s": render_s,
             "prep_s": prep_s, "points_per_scan": float(np.mean([len(s) for s in scans])), "methods": rows}
 
@@ -284,6 +287,8 @@ def print_row(row: dict[str, Any]) -> None:
     for name, r in row["methods"].items():
         if r.get("rejections"):
             print(f"  {name}: rejections {r['rejections']}")
+        if r.get("lost"):
+            print(f"  {name}: {r['lost']} scans lost (no map around the prediction, or ICP diverged)")
 
 
 def print_bunny(b: dict[str, Any]) -> None:

@@ -530,8 +530,8 @@ class Registration:
         ran = np.isfinite(self.fitness)
         moved = self.accepted & (self.moved_m > 0)
         counts: dict[str, int] = {}
-        for r in self.reasons:
-            if r:
+        for r, did in zip(self.reasons, ran):
+            if r and did:  # a rejected (or projected) ICP result; not "first scan" / "method none"
                 key = r.split(":")[0].split(" (")[0]
                 counts[key] = counts.get(key, 0) + 1
         frames = [{"index": k, "accepted": bool(self.accepted[k]), "moved_m": num(self.moved_m[k]),
