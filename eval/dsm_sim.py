@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -156,3 +157,41 @@ def simulate_block_dsm(seed: int = 0, block: BlockConfig | None = None, config: 
     """:func:`simulate_dsm` of ``build_world(block or sim_block(), seed)``."""
     world = build_world(block or sim_block(), seed=seed)
     return simulate_dsm(world, config, seed=seed)
+
+
+def score_classes(cell_xy: npt.ArrayLike, cell_class: npt.ArrayLike, world: World,
+                  classes: tuple[str, ...] = ("missing", "affected"), max_dist_m: float | None = None) -> dict[str, Any]:
+    """Precision and recall per class of a per-plant classification against the world's truth.
+
+    Each predicted cell (centre ``cell_xy`` (N,2) world metres, class ``cell_class`` (N,)) is matched to
+    the nearest true plant (``weak`` counts as ``affected``); a cell farther than ``max_dist_m``
+    (default half the plant spacing) from every plant matches none and is a false positive of its
+    class, and a plant no cell matched is a false negative of its true class. Also the true and the
+    predicted class percentages over the plants."""
+    from scipy.spatial import cKDTree
+
+    xy = np.atleast_2d(np.asarray(cell_xy, dtype=np.float64))[:, :2]
+    pred = np.asarray(cell_class).astype(str)
+    truth = np.where(world.plant_status == "weak", "affected", world.plant_status).astype(str)
+    limit = 0.5 * world.config.plant_spacing_m if max_dist_m is None else max_dist_m
+    dist, idx = cKDTree(world.plants[:, :2]).query(xy)
+    matched = dist <= limit
+    # one cell per plant: a second cell on the same plant counts as unmatched
+    first = np.zeros(len(xy), bool)
+    seen: set[int] = set()
+    for i in np.argsort(dist):
+        if matched[i] and int(idx[i]) not in seen:
+            first[i] = True
+            seen.add(int(idx[i]))
+    out: dict[str, Any] = {"n_plants": int(len(truth)), "n_cells": int(len(xy)), "n_matched": int(first.sum())}
+    plant_pred = np.full(len(truth), "none", dtype="<U8")
+    plant_pred[idx[first]] = pred[first]
+    for c in classes:
+        tp = int(np.count_nonzero((plant_pred == c) & (truth == c)))
+        n_pred = int(np.count_nonzero(pred == c))
+        n_true = int(np.count_nonzero(truth == c))
+        out[c] = {"tp": tp, "predicted": n_pred, "true": n_true,
+                  "precision": tp / n_pred if n_pred else (1.0 if n_true == 0 else 0.0),
+                  "recall": tp / n_true if n_true else 1.0}
+    out["percent_true"] = {c: 100.0 * float(np.mean(truth == c)) for c in ("ok", "affected", "missing")}
+    return out
