@@ -17,7 +17,7 @@ recall, pooled over all cases (``eval.dsm_sim.score_classes``: each cell matched
 Class percentages are reported like the UAV study's (9.5 % affected, 7.3 % missing); one case uses
 those fractions.
 
-    python bench/vines.py [--seeds 0,1,2] [--json out.json]
+    python bench/vines.py [--seeds 0,1,2] [--weak-factor F] [--noise M] [--json out.json]
 """
 
 from __future__ import annotations
@@ -64,8 +64,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", default="0,1,2", help="comma-separated world seeds (default 0,1,2)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+    ap.add_argument("--weak-factor", type=float, default=None,
+                    help="fraction of leaves a weak plant keeps (default the scene's 0.3; higher is harder)")
+    ap.add_argument("--noise", type=float, default=0.02, help="DSM height noise, 1-sigma metres (default 0.02)")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
+    sim_cfg = DsmSimConfig(noise_m=args.noise, weak_factor=args.weak_factor)
+    print(f"DSM: 5 cm cells, noise {args.noise} m, weak plants keep "
+          f"{'0.3 (scene default)' if args.weak_factor is None else args.weak_factor} of the leaves")
 
     pooled: dict[str, dict[str, dict[str, int]]] = {
         m: {c: {"tp": 0, "predicted": 0, "true": 0} for c in ("missing", "affected")} for m in METHODS}
@@ -81,7 +87,7 @@ def main() -> int:
             world = build_world(sim_block(n_rows=8, row_length_m=40.0, missing_fraction=f_miss,
                                           affected_fraction=f_weak, heading_deg=20.0), seed=seed)
             t0 = time.perf_counter()
-            sim = simulate_dsm(world, DsmSimConfig(), seed=seed)
+            sim = simulate_dsm(world, sim_cfg, seed=seed)
             sim_s.append(time.perf_counter() - t0)
             dsm, layout = sim_to_dsm(sim), layout_from_world(world)
             case: dict[str, Any] = {"seed": seed, "missing_fraction": f_miss, "weak_fraction": f_weak,
