@@ -78,6 +78,7 @@ def main() -> int:
     times: dict[str, list[float]] = {m: [] for m in METHODS}
     failures: dict[str, int] = dict.fromkeys(METHODS, 0)
     cases: list[dict[str, Any]] = []
+    ratios: dict[str, list[float]] = {"ok": [], "affected": [], "missing": []}
     sim_s: list[float] = []
     t_all = time.perf_counter()
     print(f"{'seed':>4} {'miss%':>6} {'aff%':>6} {'plants':>6} | {'true miss%':>10} {'true aff%':>9} | "
@@ -105,6 +106,10 @@ def main() -> int:
                     continue
                 times[m].append(time.perf_counter() - t1)
                 sc = score_classes(res.xy, res.cls, world)
+                if m == "ours (layout)":  # f_f / mean per true class (cells are the plants, in world order)
+                    idx = np.lexsort((layout.plant_index, layout.plant_row))
+                    for c in ratios:
+                        ratios[c] += (res.f_f[sim.status[idx] == c] / res.mean_cover).tolist()
                 for c in ("missing", "affected"):
                     for k in ("tp", "predicted", "true"):
                         pooled[m][c][k] += sc[c][k]
@@ -140,13 +145,18 @@ def main() -> int:
         summary[m] = row
         print(f"{m:<18} {row['precision_missing']:>9.3f} {row['recall_missing']:>9.3f} {row['precision_affected']:>10.3f} "
               f"{row['recall_affected']:>10.3f} {row['seconds_per_dsm']:>7.2f} {row['failed']:>6}")
+    print("\nf_f / mean cover by true class (ours, layout): 5th / 50th / 95th percentile, min, max")
+    for c, v in ratios.items():
+        a = np.asarray(v)
+        print(f"  {c:<9} {np.percentile(a, 5):.3f} / {np.percentile(a, 50):.3f} / {np.percentile(a, 95):.3f}, "
+              f"{a.min():.3f}, {a.max():.3f}  ({len(a)} plants)")
     h, w = sim.heights.shape
     print(f"\nDSM simulation (ray cast {w}x{h} cells at 5 cm): {np.mean(sim_s):.2f} s each; whole bench {total_s:.1f} s")
     ok = all(summary["ours (layout)"][k] >= 0.95 and summary["ours (no layout)"][k] >= 0.95
              for k in ("precision_missing", "recall_missing", "precision_affected", "recall_affected"))
     print(f"acceptance (precision and recall >= 0.95 per class, ours with and without layout): {'PASS' if ok else 'FAIL'}")
     if args.json is not None:
-        args.json.write_text(json.dumps({"summary": summary, "cases": cases, "sim_seconds": sim_s,
+        args.json.write_text(json.dumps({"summary": summary, "cases": cases, "ratios": ratios, "sim_seconds": sim_s,
                                          "total_seconds": total_s}, indent=1, default=float) + "\n")
     return 0 if ok else 1
 
