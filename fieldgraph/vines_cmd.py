@@ -38,6 +38,7 @@ import yaml
 
 from inspection.dsm import (
     CLASSES,
+    NO_DATA,
     Dsm,
     DsmConfig,
     PlantingLayout,
@@ -61,7 +62,7 @@ VINES_FORMAT = "fieldgraph.vines/1"
 CSV_COLUMNS: tuple[str, ...] = ("row", "plant", "f_f", "class", "x_m", "y_m", "z_m", "lat_deg", "lon_deg",
                                 "utm_e_m", "utm_n_m")
 TIFF_SUFFIXES = (".tif", ".tiff")
-_COLOURS = {"ok": "#2ca02c", "affected": "#ff9f1c", "missing": "#d62728"}
+_COLOURS = {"ok": "#2ca02c", "affected": "#ff9f1c", "missing": "#d62728", NO_DATA: "#7f7f7f"}
 
 
 def add_vines_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -256,7 +257,7 @@ def _write_png(path: Path, res: VineResult, dsm: Dsm) -> None:
     corners = np.array([[-half_u, -half_v], [half_u, -half_v], [half_u, half_v], [-half_u, half_v], [-half_u, -half_v]])
     R = np.array([[np.cos(res.row_angle_rad), -np.sin(res.row_angle_rad)],
                   [np.sin(res.row_angle_rad), np.cos(res.row_angle_rad)]])
-    for c in CLASSES:
+    for c in (*CLASSES, NO_DATA):
         sel = np.flatnonzero(res.cls == c)
         if c == "ok":
             ax0.plot(res.xy[sel, 0], res.xy[sel, 1], ".", ms=2, color=_COLOURS[c])
@@ -265,8 +266,11 @@ def _write_png(path: Path, res: VineResult, dsm: Dsm) -> None:
             q = corners @ R.T + res.xy[i]
             ax0.plot(q[:, 0], q[:, 1], "-", lw=1.2, color=_COLOURS[c])
     pct = res.percentages()
-    ax0.legend(handles=[Line2D([], [], color=_COLOURS[c], lw=2, label=f"{c} {pct[c]:.1f} %") for c in CLASSES],
-               loc="upper right", fontsize=8)
+    labels = [Line2D([], [], color=_COLOURS[c], lw=2, label=f"{c} {pct[c]:.1f} %") for c in CLASSES]
+    n_nd = res.counts()[NO_DATA]
+    if n_nd:
+        labels.append(Line2D([], [], color=_COLOURS[NO_DATA], lw=2, label=f"{NO_DATA} ({n_nd} plants)"))
+    ax0.legend(handles=labels, loc="upper right", fontsize=8)
     ax0.set_title(f"vines: {len(res.cls)} plants, row angle {np.degrees(res.row_angle_rad):.2f} deg ({res.row_angle_source})")
     ax0.set_xlabel(f"x (m, {dsm.crs_name})")
     ax0.set_ylabel("y (m)")

@@ -29,7 +29,8 @@ DSM), step by step as :func:`classify_vines` runs it:
    ``plant_spacing_m - 2 * cell_inset_m`` along the row (a neighbour's canopy overhangs the cell's
    ends) by ``cell_width_m`` (default the row spacing) across.
 7. **Canopy projective cover** ``f_f`` per plant: canopy cells over valid cells in the plant's cell.
-8. **Classes**, against the mean cover of the plants with ``f_f > 0``: ``missing`` when
+8. **Classes**, against the mean cover of the plants with ``f_f > 0`` (a cell with less than
+   ``min_valid_fraction`` of valid raster is ``no_data``, not classified): ``missing`` when
    ``f_f <= missing_max_ratio * mean`` (default 0.1: f_f = 0, or 90 % or more below the mean),
    ``affected`` when ``f_f <= affected_max_ratio * mean`` (default 0.8: 20 % to 90 % below), else
    ``ok``.
@@ -62,6 +63,8 @@ NDArrayI = npt.NDArray[np.int64]
 NDArrayB = npt.NDArray[np.bool_]
 VineClass = Literal["ok", "affected", "missing"]
 CLASSES: tuple[str, ...] = ("ok", "affected", "missing")
+#: Class of a plant cell with too little valid raster data to be classified (outside the DSM, no-data holes).
+NO_DATA = "no_data"
 
 # GeoTIFF tags (GeoTIFF 1.0 spec; GDAL's no-data tag)
 _TAG_PIXEL_SCALE = 33550
@@ -114,6 +117,8 @@ class DsmConfig:
     """A plant with ``f_f <= affected_max_ratio * mean`` (and not missing) is ``affected`` (0.8: 20 % below)."""
     cover_map_m: float = 0.25
     """Grid step of the spline-interpolated cover map, metres."""
+    min_valid_fraction: float = 0.5
+    """A plant cell with less than this fraction of valid raster cells is ``no_data`` (not classified), 0..1."""
 
     def __post_init__(self) -> None:
         if self.ground not in ("estimate", "zero"):
@@ -146,6 +151,8 @@ class DsmConfig:
         if not 0 <= self.missing_max_ratio < self.affected_max_ratio < 1:
             raise ConfigError(f"dsm: need 0 <= missing_max_ratio < affected_max_ratio < 1, got "
                               f"{self.missing_max_ratio} and {self.affected_max_ratio}")
+        if not (np.isfinite(self.min_valid_fraction) and 0 <= self.min_valid_fraction <= 1):
+            raise ConfigError(f"dsm: min_valid_fraction must be in [0, 1], got {self.min_valid_fraction}")
         if self.row_angle_deg is not None and not np.isfinite(self.row_angle_deg):
             raise ConfigError(f"dsm: row_angle_deg must be finite degrees or null, got {self.row_angle_deg}")
 
@@ -414,7 +421,7 @@ class VineResult:
     f_f: NDArrayF
     """(M,) canopy projective cover of the plant's cell, 0..1."""
     cls: npt.NDArray[np.str_]
-    """(M,) ``ok`` | ``affected`` | ``missing``."""
+    """(M,) ``ok`` | ``affected`` | ``missing`` | ``no_data`` (too little valid raster in the cell)."""
     xy: NDArrayF
     """(M,2) cell centre in the raster's frame, metres."""
     z: NDArrayF
@@ -422,7 +429,7 @@ class VineResult:
     n_valid: NDArrayI
     """(M,) valid raster cells in the plant's cell."""
     mean_cover: float
-    """Mean f_f of the plants with f_f > 0: the reference of the classes."""
+    """Mean f_f of the plants with f_f > 0 and enough data: the reference of the classes."""
     row_angle_rad: float
     """ENU yaw of the row direction used (estimated or given), radians."""
     row_angle_source: str
@@ -443,11 +450,14 @@ class VineResult:
     """Raster-frame xy of the row frame's origin (u = v = 0), metres."""
 
     def counts(self) -> dict[str, int]:
-        return {c: int(np.count_nonzero(self.cls == c)) for c in CLASSES}
+        """Plants per class, ``no_data`` included."""
+        return {c: int(np.count_nonzero(self.cls == c)) for c in (*CLASSES, NO_DATA)}
 
     def percentages(self) -> dict[str, float]:
-        n = max(len(self.cls), 1)
-        return {c: 100.0 * v / n for c, v in self.counts().items()}
+        """Percent of the classified plants (``no_data`` left out) per class ``ok``, ``affected``, ``missing``."""
+        counts = self.counts()
+        n = max(len(self.cls) - counts[NO_DATA], 1)
+        return {c: 100.0 * counts[c] / n for c in CLASSES}
 
     def uv_to_xy(self, uv: npt.ArrayLike) -> NDArrayF:
         """Row-frame (u along, v across) (N,2) -> raster-frame xy (N,2)."""
@@ -720,7 +730,9 @@ def classify_vines(dsm: Dsm, config: DsmConfig | None = None, layout: PlantingLa
 
     # 7. canopy projective cover per plant
     f_f, n_valid = _cover(u, v, can_valid, cells, 0.5 * plant_spacing - cfg.cell_inset_m, 0.5 * width)
-    present = f_f > 0
+    expected = (plant_spacing - 2 * cfg.cell_inset_m) * width / dsm.cell_m**2
+    has_data = n_valid >= max(cfg.min_valid_fraction * expected, 1.0)
+    present = (f_f > 0) & has_data
     if not present.any():
         raise DatasetError(f"{dsm.source}: no plant cell holds canopy; check the layout's frame against the raster's")
     mean = float(f_f[present].mean())
@@ -728,7 +740,7 @@ def classify_vines(dsm: Dsm, config: DsmConfig | None = None, layout: PlantingLa
     cls = np.full(len(f_f), "ok", dtype="<U8")
     cls[f_f <= cfg.affected_max_ratio * mean] = "affected"
     cls[f_f <= cfg.missing_max_ratio * mean] = "missing"
-    cls[n_valid == 0] = "missing"  # no data at all: nothing seen there either (counted, documented)
+    cls[~has_data] = NO_DATA
     # 9. cover map
     cu, cv, cmap = _cover_map(cells, f_f, cfg.cover_map_m)
 

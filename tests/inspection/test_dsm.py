@@ -77,6 +77,19 @@ def test_planted_missing_and_affected_found(small_sim) -> None:  # type: ignore[
     assert np.all((res.cover_map >= 0) & (res.cover_map <= 1))
 
 
+def test_cells_without_data_are_not_classified(small_sim) -> None:  # type: ignore[no-untyped-def]
+    # crop the DSM to its southern half: the layout's plants beyond it have no data, not "missing"
+    d = sim_to_dsm(small_sim)
+    h = d.heights.copy()
+    h[: h.shape[0] // 2] = np.nan
+    res = classify_vines(Dsm(h, d.origin_xy, d.cell_m, None, d.datum), DsmConfig(), layout_from_world(small_sim.world))
+    counts = res.counts()
+    xy_pix = Dsm(h, d.origin_xy, d.cell_m).to_pixel(res.xy)
+    far_north = xy_pix[:, 1] < h.shape[0] // 2 - 30  # 1.5 m from the crop edge
+    assert np.all(res.cls[far_north] == "no_data") and counts["no_data"] >= far_north.sum() > 0
+    assert sum(res.percentages().values()) == pytest.approx(100.0)
+
+
 def test_ground_estimate_follows_the_terrain(small_sim) -> None:  # type: ignore[no-untyped-def]
     res = classify_vines(sim_to_dsm(small_sim), DsmConfig(), layout_from_world(small_sim.world))
     truth_agl = small_sim.heights - small_sim.ground
@@ -161,7 +174,7 @@ def test_cmd_vines_schema(small_sim, tmp_path: Path) -> None:  # type: ignore[no
     assert len(rows) - 1 == len(small_sim.world.plants)
     for r in rows[1:]:
         int(r[0]), int(r[1])
-        assert 0.0 <= float(r[2]) <= 1.0 and r[3] in ("ok", "affected", "missing")
+        assert 0.0 <= float(r[2]) <= 1.0 and r[3] in ("ok", "affected", "missing", "no_data")
         for v in r[4:]:
             float(v)  # every position is a number (the GeoTIFF is in UTM)
         assert float(r[9]) == pytest.approx(float(r[4]), abs=0.01)  # UTM in, UTM out
@@ -171,7 +184,9 @@ def test_cmd_vines_schema(small_sim, tmp_path: Path) -> None:  # type: ignore[no
                 "seconds", "config", "evaluation"):
         assert key in doc, key
     assert doc["format"] == "fieldgraph.vines/1" and doc["frame"] == f"EPSG:{small_sim.world.datum.utm_epsg}"
-    assert set(doc["counts"]) == {"ok", "affected", "missing"} and sum(doc["counts"].values()) == doc["n_plants"]
+    assert set(doc["counts"]) == {"ok", "affected", "missing", "no_data"}
+    assert sum(doc["counts"].values()) == doc["n_plants"] and doc["counts"]["no_data"] == 0
+    assert set(doc["percent"]) == {"ok", "affected", "missing"}
     assert sum(doc["percent"].values()) == pytest.approx(100.0)
     assert (out / "vines.png").stat().st_size > 1000
 
