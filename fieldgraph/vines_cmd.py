@@ -87,7 +87,6 @@ def add_vines_parser(subparsers: Any) -> argparse.ArgumentParser:
     v.add_argument("--epsg", type=int, default=None, help="cloud input: EPSG code of the cloud's projected CRS")
     v.add_argument("--datum", default=None, metavar="LAT,LON,ALT",
                    help="cloud input in local ENU: the WGS84 datum, for lat/lon and UTM positions")
-    v.set_defaults(func=cmd_vines)
     return v
 
 

@@ -324,6 +324,8 @@ def read_geotiff(path: str | os.PathLike[str]) -> Dsm:
                            "projected CRS in metres (UTM) first")
     if epsg is not None and not 1024 <= epsg < 32767:
         raise DatasetError(f"{p} field ProjectedCSTypeGeoKey: a user-defined CRS ({epsg}); an EPSG code is needed")
+    if epsg is not None:
+        _check_projected(epsg, f"{p} field ProjectedCSTypeGeoKey")
     # 3. no data
     nodata = tags.get(_TAG_GDAL_NODATA)
     if nodata is not None:
@@ -342,6 +344,8 @@ def write_geotiff(path: str | os.PathLike[str], dsm: Dsm) -> None:
     A local ENU raster (``epsg=None``) is written with no CRS key (user-defined model)."""
     from PIL import Image, TiffImagePlugin, TiffTags
 
+    if dsm.epsg is not None:
+        _check_projected(dsm.epsg, f"write_geotiff {path}")
     x0, y0 = dsm.origin_xy
     ifd = TiffImagePlugin.ImageFileDirectory_v2()
     ifd[_TAG_PIXEL_SCALE] = (dsm.cell_m, dsm.cell_m, 0.0)
@@ -363,6 +367,21 @@ def write_geotiff(path: str | os.PathLike[str], dsm: Dsm) -> None:
     tmp = p.with_name(f".{p.stem}.tmp{os.getpid()}{p.suffix}")
     Image.fromarray(dsm.heights.astype(np.float32)).save(tmp, tiffinfo=ifd, compression="tiff_adobe_deflate")
     os.replace(tmp, p)
+
+
+def _check_projected(epsg: int, where: str) -> None:
+    """Raise DatasetError unless ``epsg`` is a known projected CRS in metres (pyproj)."""
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError
+
+    try:
+        crs = CRS.from_epsg(epsg)
+    except CRSError:
+        raise DatasetError(f"{where}: unknown EPSG code {epsg}") from None
+    unit = crs.axis_info[0].unit_name if crs.axis_info else ""
+    if not crs.is_projected or unit not in ("metre", "meter"):
+        raise DatasetError(f"{where}: EPSG:{epsg} is not a projected CRS in metres ({crs.name}); "
+                           "reproject the DSM to UTM first")
 
 
 def _geokeys(raw: Any) -> dict[int, int]:

@@ -132,9 +132,21 @@ def test_bad_inputs_raise(tmp_path: Path) -> None:
     Image.fromarray(np.zeros((8, 8), np.float32)).save(plain)
     with pytest.raises(DatasetError, match="without GeoTIFF tags"):
         read_geotiff(plain)
+    from PIL import TiffImagePlugin, TiffTags
+
+    ifd = TiffImagePlugin.ImageFileDirectory_v2()
+    for tag, val, typ in ((33550, (1e-6, 1e-6, 0.0), TiffTags.DOUBLE), (33922, (0.0, 0.0, 0.0, 11.0, 44.0, 0.0), TiffTags.DOUBLE),
+                          (34735, (1, 1, 0, 2, 1024, 0, 1, 2, 2048, 0, 1, 4326), TiffTags.SHORT)):
+        ifd[tag] = val
+        ifd.tagtype[tag] = typ
+    Image.fromarray(np.zeros((8, 8), np.float32)).save(tmp_path / "geo.tif", tiffinfo=ifd)
+    with pytest.raises(DatasetError, match="geo.tif field GeoKeyDirectory: a geographic CRS"):
+        read_geotiff(tmp_path / "geo.tif")
     (tmp_path / "junk.tif").write_text("not a tiff")
     with pytest.raises(DatasetError, match="junk.tif: not a readable TIFF"):
         read_geotiff(tmp_path / "junk.tif")
+    with pytest.raises(DatasetError, match="not a projected CRS in metres"):
+        write_geotiff(tmp_path / "ll.tif", Dsm(np.zeros((4, 4)), (11.0, 44.0), 1e-6, 4326))
     with pytest.raises(ConfigError, match="min_height_m"):
         DsmConfig(min_height_m=-1.0)
     with pytest.raises(ConfigError, match="missing_max_ratio"):
