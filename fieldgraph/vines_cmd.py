@@ -276,7 +276,9 @@ def _write_png(path: Path, res: VineResult, dsm: Dsm) -> None:
     ax0.set_aspect("equal")
     ax1 = fig.add_subplot(1, 2, 2)
     if res.cover_map.size:
-        ext = (res.cover_u[0], res.cover_u[-1], res.cover_v[0], res.cover_v[-1])
+        pad_u = 0.5 * res.plant_spacing_m if res.cover_u[-1] <= res.cover_u[0] else 0.0  # one plant / one row:
+        pad_v = 0.5 * res.row_spacing_m if res.cover_v[-1] <= res.cover_v[0] else 0.0  # draw its cell's extent
+        ext = (res.cover_u[0] - pad_u, res.cover_u[-1] + pad_u, res.cover_v[0] - pad_v, res.cover_v[-1] + pad_v)
         im1 = ax1.imshow(res.cover_map, origin="lower", extent=ext, cmap="YlGn", vmin=0.0,
                          vmax=max(float(np.nanmax(res.cover_map)), 1e-6), aspect="auto", interpolation="bilinear")
         fig.colorbar(im1, ax=ax1, label="canopy projective cover f_f", shrink=0.8)

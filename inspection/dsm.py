@@ -117,8 +117,9 @@ class DsmConfig:
     """A plant with ``f_f <= affected_max_ratio * mean`` (and not missing) is ``affected`` (0.8: 20 % below)."""
     cover_map_m: float = 0.25
     """Grid step of the spline-interpolated cover map, metres."""
-    min_valid_fraction: float = 0.5
-    """A plant cell with less than this fraction of valid raster cells is ``no_data`` (not classified), 0..1."""
+    min_valid_fraction: float = 0.25
+    """A plant cell with less than this fraction of valid raster cells is ``no_data`` (not classified), 0..1;
+    low enough for a ground robot's map, which sees a wall and the lane beside it, not the whole cell."""
 
     def __post_init__(self) -> None:
         if self.ground not in ("estimate", "zero"):
@@ -583,7 +584,7 @@ def estimate_row_angle(mask: NDArrayB, cell_m: float, max_points: int = 150_000,
     return best
 
 
-def estimate_row_spacing(v: NDArrayF, bin_m: float, lo_m: float = 0.8, hi_m: float = 8.0) -> float:
+def estimate_row_spacing(v: NDArrayF, bin_m: float, lo_m: float = 0.8, hi_m: float = 8.0, where: str = "DSM") -> float:
     """Row spacing (m) from across-row canopy coordinates ``v`` (N,): the first strong peak of the
     autocorrelation of their histogram between ``lo_m`` and ``hi_m``."""
     k = np.floor((v - v.min()) / bin_m).astype(np.int64)
@@ -594,12 +595,14 @@ def estimate_row_spacing(v: NDArrayF, bin_m: float, lo_m: float = 0.8, hi_m: flo
     lags = np.arange(n) * bin_m
     sel = (lags >= lo_m) & (lags <= min(hi_m, 0.5 * n * bin_m))
     if not sel.any() or ac[0] <= 0:
-        raise DatasetError("the DSM is too small across the rows to estimate the row spacing; set row_spacing_m")
+        raise DatasetError(f"{where}: the canopy spans too little across the rows to estimate the row spacing "
+                           "(one row?); set row_spacing_m (--row-spacing)")
     idx = np.flatnonzero(sel)
     peaks = idx[(ac[idx] >= ac[np.maximum(idx - 1, 0)]) & (ac[idx] >= ac[np.minimum(idx + 1, n - 1)])]
     strong = peaks[ac[peaks] >= 0.3 * ac[0]]
     if len(strong) == 0:
-        raise DatasetError("no periodic row pattern across the rows of the canopy mask; set row_spacing_m")
+        raise DatasetError(f"{where}: no periodic row pattern across the rows of the canopy mask (one row?); "
+                           "set row_spacing_m (--row-spacing)")
     i = int(strong[0])
     # parabolic refinement of the peak
     if 0 < i < n - 1:
@@ -743,7 +746,7 @@ def classify_vines(dsm: Dsm, config: DsmConfig | None = None, layout: PlantingLa
             m = cells.row == r
             cells.uv[m, 1] = cells.uv[m, 1].mean()
     else:
-        row_spacing = cfg.row_spacing_m or estimate_row_spacing(v[can_valid], dsm.cell_m)
+        row_spacing = cfg.row_spacing_m or estimate_row_spacing(v[can_valid], dsm.cell_m, where=dsm.source)
         cells = _grid_cells(u[can_valid], v[can_valid], row_spacing, plant_spacing)
     width = cfg.cell_width_m or row_spacing
 
@@ -752,6 +755,9 @@ def classify_vines(dsm: Dsm, config: DsmConfig | None = None, layout: PlantingLa
     expected = (plant_spacing - 2 * cfg.cell_inset_m) * width / dsm.cell_m**2
     has_data = n_valid >= max(cfg.min_valid_fraction * expected, 1.0)
     present = (f_f > 0) & has_data
+    if not has_data.any():
+        raise DatasetError(f"{dsm.source}: no plant cell has {cfg.min_valid_fraction:.0%} of its area in valid raster "
+                           f"(best {n_valid.max() / expected:.0%}); lower min_valid_fraction or check the cells' frame")
     if not present.any():
         raise DatasetError(f"{dsm.source}: no plant cell holds canopy; check the layout's frame against the raster's")
     mean = float(f_f[present].mean())
