@@ -45,7 +45,8 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -506,12 +507,9 @@ def estimate_ground(dsm: Dsm, window_m: float, percentile: float) -> NDArrayF:
     pad = np.full((nb_r * b, nb_c * b), np.nan)
     pad[:h, :w] = dsm.heights
     blocks = pad.reshape(nb_r, b, nb_c, b).transpose(0, 2, 1, 3).reshape(nb_r, nb_c, b * b)
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN blocks give NaN, filled below
-            g = np.nanpercentile(blocks, percentile, axis=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN blocks give NaN, filled below
+        g = np.nanpercentile(blocks, percentile, axis=2)
     bad = ~np.isfinite(g)
     if bad.all():
         raise DatasetError(f"{dsm.source}: no data to estimate the ground from")
@@ -786,8 +784,6 @@ def classify_vines(dsm: Dsm, config: DsmConfig | None = None, layout: PlantingLa
 def plain_threshold(dsm: Dsm, config: DsmConfig | None = None, layout: PlantingLayout | None = None) -> VineResult:
     """Baseline: the same cells and classes on a plain height threshold (no fill, no roughness, no opening)."""
     cfg = config or DsmConfig()
-    from dataclasses import replace
-
     base = replace(cfg, fill_max_m=0.0, roughness_threshold=0.0, open_px=0)
     return classify_vines(dsm, base, layout)
 
