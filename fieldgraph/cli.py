@@ -93,6 +93,9 @@ def _parser() -> argparse.ArgumentParser:
     from fieldgraph.tags_cmd import add_tags_parser
 
     add_tags_parser(sub)
+    from fieldgraph.vines_cmd import add_vines_parser
+
+    add_vines_parser(sub)
 
     d = sub.add_parser("demo", help="simulate the synthetic orchard, optimize, evaluate and report")
     d.add_argument("-o", "--out", type=Path, default=Path("demo_out"), help="output folder (default ./demo_out)")

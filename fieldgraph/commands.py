@@ -12,6 +12,7 @@ from typing import Any
 from fieldgraph.config import OptimizeConfig, load_config
 from fieldgraph.pipeline import RunPipeline, write_json
 from fieldgraph.tags_cmd import cmd_tags  # noqa: F401  (the `tags` command, dispatched by name from cli.main)
+from fieldgraph.vines_cmd import cmd_vines  # noqa: F401  (the `vines` command, dispatched by name from cli.main)
 from slam.errors import ConfigError, DatasetError
 
 

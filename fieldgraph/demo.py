@@ -128,9 +128,9 @@ def images_setup() -> tuple[Any, Any]:
     return block, sim
 
 
-def _row_window(run_dir: Path, length_m: float, start_m: float = 4.0) -> tuple[float, float]:
-    """Start and end stamps (s) of the first straight pass along corridor 0, ``start_m`` into the row,
-    ``length_m`` long (the ground truth says where the robot is)."""
+def _row_window(run_dir: Path, length_m: float, start_m: float = 4.0, corridor: int = 0) -> tuple[float, float]:
+    """Start and end stamps (s) of the first straight pass along ``corridor`` (either direction),
+    from ``start_m`` to ``start_m + length_m`` along the row (the ground truth says where the robot is)."""
     import numpy as np
 
     from eval.world import World
@@ -142,10 +142,10 @@ def _row_window(run_dir: Path, length_m: float, start_m: float = 4.0) -> tuple[f
     uvw = world.to_block(gt.positions)
     heading = gt.poses[:, :3, 0] @ world.T_world_block[:3, 0]
     S = world.config.row_spacing_m
-    inside = (uvw[:, 1] > 0) & (uvw[:, 1] < S) & (heading > 0.99)
+    inside = (uvw[:, 1] > corridor * S) & (uvw[:, 1] < (corridor + 1) * S) & (np.abs(heading) > 0.99)
     sel = np.flatnonzero(inside & (uvw[:, 0] >= start_m) & (uvw[:, 0] <= start_m + length_m))
     if not len(sel):
-        raise DatasetError(f"{run_dir}: the robot never drives {start_m}..{start_m + length_m} m along corridor 0")
+        raise DatasetError(f"{run_dir}: the robot never drives {start_m}..{start_m + length_m} m along corridor {corridor}")
     k = sel[: int(np.argmax(np.diff(sel) > 1)) + 1] if np.any(np.diff(sel) > 1) else sel
     return float(gt.stamps[k[0]]), float(gt.stamps[k[-1]])
 

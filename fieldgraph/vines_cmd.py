@@ -70,7 +70,7 @@ def add_vines_parser(subparsers: Any) -> argparse.ArgumentParser:
     v = subparsers.add_parser(
         "vines", help="missing and affected vines from a DSM (run folder, GeoTIFF or point cloud)",
         description="Per-plant canopy projective cover from a digital surface model, classified into ok, "
-                    "affected (20-90 %% below the mean cover) and missing; writes vines.csv, vines.json, vines.png.",
+                    "affected (20-90 % below the mean cover) and missing; writes vines.csv, vines.json, vines.png.",
     )
     v.add_argument("input", type=Path, help="run folder (map.ply, or a simulated run's world.json), "
                                             "a GeoTIFF DSM (.tif), or a PLY/PCD/LAS/LAZ/xyz cloud")

@@ -1,0 +1,104 @@
+"""Registration seeded by the *optimized* trajectory on a 20 m row: ours beside ICP-only chaining.
+
+The demo's simulated block, per GNSS preset (``open``: RTK in the open; ``net``: under a hail net,
+degraded fixes): ``simulate_run`` + ``RunPipeline`` (the fused batch smoother: GNSS, VO, wheels,
+tags) give the optimized ``trajectory.tum`` of the whole drive; the side RGB-D camera is rendered
+at 2 Hz over 20 m of a corridor (``fieldgraph.demo._row_window``: the first for ``open``, the
+first under the net for ``net``) and the scans are
+registered by ``fieldgraph.map_pipeline.MapPipeline`` (enhance + register, no mesh) with
+``none`` (the trajectory as is), ``trajectory`` (ours: seeds refined by tiered ICP with the
+acceptance test; absolute and relative seeds) and ``icp`` (the paper's ICP-only frame-to-map
+chaining). Distances to the truth (``evaluate_against_truth``): fused map to the scene's surface,
+RMS and median, and the registered camera positions, RMS and max.
+
+    python bench/register_optimized.py [--presets open,net] [--out /tmp/fieldgraph_register_opt] [--reuse]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from eval.render_run import RenderConfig, render_run  # noqa: E402
+from eval.scene import SceneConfig, build_scene  # noqa: E402
+from eval.simulate import SimConfig, TagSimConfig, simulate_run  # noqa: E402
+from eval.world import World  # noqa: E402
+from fieldgraph.config import OptimizeConfig  # noqa: E402
+from fieldgraph.demo import _row_window  # noqa: E402
+from fieldgraph.map_pipeline import MapConfig, MapPipeline, evaluate_against_truth  # noqa: E402
+from fieldgraph.pipeline import RunPipeline  # noqa: E402
+from slam.camera import Rig  # noqa: E402
+from slam.trajectory import Trajectory  # noqa: E402
+
+ROW_M = 20.0
+#: the corridor mapped per preset: the first (open sky) and, for ``net``, the first under the hail net
+CORRIDOR = {"open": 0, "net": 4, "net-multipath": 4}
+METHODS = {"none": {"method": "none"}, "trajectory (ours)": {"method": "trajectory"},
+           "trajectory, relative seeds": {"method": "trajectory", "seed_mode": "relative"},
+           "icp chaining (paper)": {"method": "icp"}}
+
+
+def prepare(out: Path, preset: str, seed: int, reuse: bool) -> tuple[Path, Path]:
+    run_dir, opt = out / "runs" / preset, out / preset
+    if not (reuse and (opt / "trajectory.tum").is_file()):
+        simulate_run(run_dir, seed=seed, preset=preset, sim=SimConfig(tags=TagSimConfig(stops=True, render=True)))
+        pipe = RunPipeline(run_dir, replace(OptimizeConfig(), vo="file", rerun=False, html=False), smoothers=["batch"])
+        pipe.write(opt, pipe.run())
+        world = World.load_json(run_dir / "world.json")
+        gt = Trajectory.read(run_dir / "groundtruth.tum")
+        a, b = _row_window(run_dir, ROW_M, start_m=3.0, corridor=CORRIDOR[preset])
+        render_run(run_dir, world, build_scene(world, SceneConfig(), seed), Rig.load(run_dir / "rig.yaml"),
+                   gt[(gt.stamps >= a) & (gt.stamps <= b)], {}, RenderConfig(rate_hz=2.0, cameras=("cam_side",)), seed)
+    return run_dir, opt / "trajectory.tum"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--presets", default="open,net")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=Path("/tmp/fieldgraph_register_opt"))
+    ap.add_argument("--reuse", action="store_true", help="keep runs already simulated, optimized and rendered")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    res: dict[str, Any] = {}
+    print(f"{'preset':<8}{'method':<28}{'map RMS m':>11}{'map med m':>11}{'cam RMS m':>11}{'cam max m':>11}"
+          f"{'ICP kept':>10}{'s':>7}")
+    for preset in [p.strip() for p in args.presets.split(",") if p.strip()]:
+        run_dir, traj = prepare(args.out, preset, args.seed, args.reuse)
+        gt = Trajectory.read(run_dir / "groundtruth.tum")
+        for name, reg in METHODS.items():
+            from mapping.register import register_config_from_dict
+
+            cfg = replace(MapConfig(), register=register_config_from_dict(reg), rerun=False, html=False)
+            t0 = time.perf_counter()
+            pipe = MapPipeline(run_dir, traj, cfg, mesh=False)
+            result = pipe.run()
+            dt = result.report["seconds"]["register"]
+            ev = evaluate_against_truth(run_dir, result) or {}
+            T = result.registration.T_world_cam if result.registration is not None else np.zeros((0, 4, 4))
+            T_bc = Rig.load(run_dir / "rig.yaml").cameras["cam_side"].T_base_cam
+            stamps = np.array([f.stamp for f in result.frames])
+            err = np.linalg.norm(T[:, :3, 3] - (gt.interpolate(stamps).poses @ T_bc)[:, :3, 3], axis=1)
+            r = {"map_rms_m": ev.get("map_rms_m"), "map_median_m": ev.get("map_median_m"),
+                 "camera_rms_m": float(np.sqrt(np.mean(err**2))), "camera_max_m": float(err.max()),
+                 "n_accepted": result.report["register"]["n_accepted"], "n_scans": result.report["register"]["n_scans"],
+                 "register_s": dt, "wall_s": time.perf_counter() - t0}
+            res[f"{preset}/{name}"] = r
+            print(f"{preset:<8}{name:<28}{r['map_rms_m']:>11.4f}{r['map_median_m']:>11.4f}{r['camera_rms_m']:>11.4f}"
+                  f"{r['camera_max_m']:>11.4f}{r['n_accepted']:>6}/{r['n_scans']:<3}{dt:>7.1f}", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
