@@ -93,8 +93,9 @@ class RegisterConfig:
     """Maximum ICP iterations per tier."""
     convergence: float = 1e-4
     """ICP stops when the update's norm (rad and m together) falls below this."""
-    max_points_per_voxel: int = 20
-    """Points a voxel of a tier's map keeps (KISS-ICP's default)."""
+    max_points_per_voxel: int = 5
+    """Points a voxel of a tier's map keeps (KISS-ICP's default is 20, for LiDAR; 1 cm RGB-D scans
+    need fewer: 5 registers the 3 m row as well, 8.4 -> 5.8 s with plane_iterations 5)."""
     map_radius_m: float = 3.0
     """The map registered against keeps points within this distance of the current camera, metres
     (a local map, as KISS-ICP does; the fused output keeps everything)."""
@@ -120,7 +121,7 @@ class RegisterConfig:
     degenerate: DegeneratePolicy = "seed"
     """What a degenerate scan keeps: ``seed`` (all of it) or ``project`` (the ICP correction along the
     well-conditioned directions only)."""
-    plane_iterations: int = 10
+    plane_iterations: int = 5
     """Gauss-Newton iterations of the point-to-plane polish after the KISS-ICP tiers, at the finest
     distance (0: KISS-ICP's point-to-point only)."""
     normal_neighbours: int = 20
