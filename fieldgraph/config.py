@@ -125,8 +125,14 @@ def to_dict(obj: Any) -> Any:
 
 def load_config(path: str | os.PathLike[str] | None) -> OptimizeConfig:
     """Read an OptimizeConfig from YAML (every key optional), or the defaults when ``path`` is None."""
+    result: OptimizeConfig = load_yaml_config(OptimizeConfig, path)
+    return result
+
+
+def load_yaml_config(cls: type[Any], path: str | os.PathLike[str] | None) -> Any:
+    """Dataclass ``cls`` from a YAML file (every key optional, unknown keys raise), or ``cls()``."""
     if path is None:
-        return OptimizeConfig()
+        return cls()
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{p}: no such config file")
@@ -136,8 +142,7 @@ def load_config(path: str | os.PathLike[str] | None) -> OptimizeConfig:
         raise ConfigError(f"{p}: not valid YAML ({e})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping at top level")
-    result: OptimizeConfig = from_dict(OptimizeConfig, data, str(p))
-    return result
+    return from_dict(cls, data, str(p))
 
 
 def save_config(cfg: Any, path: str | os.PathLike[str]) -> None:

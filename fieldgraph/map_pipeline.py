@@ -100,22 +100,9 @@ class MapConfig:
 
 def load_map_config(path: str | Path | None) -> MapConfig:
     """A MapConfig from YAML (every key optional; unknown keys raise), or the defaults."""
-    if path is None:
-        return MapConfig()
-    import yaml
+    from fieldgraph.config import load_yaml_config
 
-    from fieldgraph.config import from_dict
-
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"{p}: no such config file")
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: not valid YAML ({e})") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{p}: expected a mapping at top level")
-    cfg: MapConfig = from_dict(MapConfig, data, str(p))
+    cfg: MapConfig = load_yaml_config(MapConfig, path)
     return cfg
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -23,21 +21,9 @@ def _subsample(points: np.ndarray, colors: np.ndarray | None, n_max: int = MAX_P
 
 def write_map_recording(path: Path, result: Any) -> None:
     """``recording.rrd`` of a MapResult, written atomically."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    rec = rr.RecordingStream("fieldgraph-mapping", recording_id=uuid.uuid4())
-    ok = False
-    try:
-        rec.save(tmp)
-        log_mapping(rec, result)
-        rec.flush()
-        ok = True
-    finally:
-        rec.disconnect()
-        if ok:
-            os.replace(tmp, path)
-        else:
-            tmp.unlink(missing_ok=True)
+    from fieldgraph.viz import save_recording
+
+    save_recording(path, "fieldgraph-mapping", lambda rec: log_mapping(rec, result))
 
 
 def log_mapping(rec: rr.RecordingStream, result: Any) -> None:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import os
 import uuid
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -65,20 +65,26 @@ _PLANT_COLORS: dict[str, tuple[int, int, int]] = {"ok": (49, 163, 84), "weak": (
 # public
 # --------------------------------------------------------------------------------------------------
 def write_recording(path: Path, artifacts: dict[str, Any]) -> None:
-    """Write ``artifacts`` (as built by ``RunPipeline.artifacts``) to the rerun file ``path``, atomically.
+    """Write ``artifacts`` (as built by ``RunPipeline.artifacts``) to the rerun file ``path``, atomically."""
+    save_recording(path, "fieldgraph", lambda rec: log_artifacts(rec, artifacts), _blueprint())
 
-    A fresh ``RecordingStream`` per call (not the process-global recording of ``rr.init``), so two
-    recordings in one process never mix; the stream saves to a temporary file, which is renamed once
-    the stream is closed.
+
+def save_recording(path: Path, app_id: str, log: Callable[[rr.RecordingStream], None],
+                   blueprint: rrb.Blueprint | None = None) -> None:
+    """Run ``log(rec)`` on a fresh ``RecordingStream`` saved to ``path``, atomically.
+
+    A fresh stream per call (not the process-global recording of ``rr.init``), so two recordings in
+    one process never mix; the stream saves to a temporary file, which is renamed once the stream is
+    closed (nothing is left behind if ``log`` raises).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    rec = rr.RecordingStream("fieldgraph", recording_id=uuid.uuid4())
+    rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
     ok = False
     try:
-        rec.save(tmp, default_blueprint=_blueprint())  # before any logging: the sink must exist first
-        log_artifacts(rec, artifacts)
+        rec.save(tmp, default_blueprint=blueprint)  # before any logging: the sink must exist first
+        log(rec)
         rec.flush()
         ok = True
     finally:

@@ -110,14 +110,33 @@ class RunFolder:
         """An indexable :class:`RunFolderStereo` of ``camera`` (default: the rig's only stereo camera)."""
         return RunFolderStereo(self, camera)
 
-    def rgbd_frames(self, camera: str) -> Iterator[RgbdFrame]:
+    def rgbd_frames(self, camera: str, threads: int = 2) -> Iterator[RgbdFrame]:
         """``cameras/<camera>/rgb|depth/<stamp_ns>.png`` matched by stamp, in time order.
 
         RGB is (H,W,3) uint8 in RGB order; depth is uint16 millimetres on disk and comes back as
-        float32 metres with 0 = invalid. Frames without both images are skipped (logged)."""
+        float32 metres with 0 = invalid. Frames without both images are skipped (logged). PNG
+        decoding (which releases the GIL) runs ``threads`` frames ahead in a thread pool."""
+        from concurrent.futures import ThreadPoolExecutor
+
         pairs, _ = self._paired(camera, "rgb", "depth")
-        for ns, rgb_p, depth_p in pairs:
-            yield RgbdFrame(ns * 1e-9, camera, _read_rgb(rgb_p), _read_depth_m(depth_p))
+
+        def read(item: tuple[int, Path, Path]) -> RgbdFrame:
+            ns, rgb_p, depth_p = item
+            return RgbdFrame(ns * 1e-9, camera, _read_rgb(rgb_p), _read_depth_m(depth_p))
+
+        if threads <= 1:
+            yield from map(read, pairs)
+            return
+        from collections import deque
+
+        with ThreadPoolExecutor(threads) as ex:
+            ahead = 2 * threads
+            pending = deque(ex.submit(read, p) for p in pairs[:ahead])
+            for k in range(len(pairs)):
+                frame = pending.popleft().result()
+                if k + ahead < len(pairs):
+                    pending.append(ex.submit(read, pairs[k + ahead]))
+                yield frame
 
     @property
     def tags_yaml(self) -> Path | None:
