@@ -419,13 +419,16 @@ def tiered_icp(source_points: NDArrayF, map_: TieredMap | Cloud | NDArrayF, T_in
         tier_poses.append(T.copy())
     gate = gate_distance_m if gate_distance_m is not None else d[len(d) // 2]
     normals = source_normals if source_normals is not None else estimate_normals(src)
+    # the polish and the acceptance statistics on the fine tier's sampling (KISS-ICP's own fine-tier
+    # source), each point with the normal of its nearest scan point: a quarter of the points of a
+    # 1 cm scan, the same fitness / RMSE / conditioning to within sampling noise
+    src_p = _voxel_down(src, tmap.voxels_m[-1])
+    _, nn = cKDTree(src).query(src_p, k=1)
+    nrm_p = normals[nn]
     if plane_iterations > 0:
-        # on the fine tier's sampling (KISS-ICP's own fine-tier source), normals of the nearest point
-        src_p = _voxel_down(src, tmap.voxels_m[-1])
-        _, nn = cKDTree(src).query(src_p, k=1)
-        T = _point_to_plane(src_p, normals[nn], tmap, T, d[-1], plane_iterations, convergence)
+        T = _point_to_plane(src_p, nrm_p, tmap, T, d[-1], plane_iterations, convergence)
         tier_poses.append(T.copy())
-    fit, rmse, n_in, ev, evec, c, L = fit_quality(se3.transform_points(T, src), normals @ T[:3, :3].T, tmap, gate)
+    fit, rmse, n_in, ev, evec, c, L = fit_quality(se3.transform_points(T, src_p), nrm_p @ T[:3, :3].T, tmap, gate)
     return IcpResult(T, fit, rmse, n_in, ev, evec, c, L, tier_poses)
 
 
