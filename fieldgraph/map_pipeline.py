@@ -127,6 +127,8 @@ class MapResult:
     mesh: TexturedMesh | None
     walls: list[Wall]
     trajectory: Trajectory
+    scans: list[Cloud] = field(default_factory=list)
+    """The enhanced camera-frame scans (for evaluation: the map on the seeds)."""
 
 
 def split_walls(T_world_cam: NDArrayF, angle_deg: float, jump_m: float) -> list[list[int]]:
@@ -186,7 +188,7 @@ class MapPipeline:
         walls = self._canopy(frames, reg.T_world_cam, traj)
         self.seconds["canopy"] = time.perf_counter() - t0
         report = self._report(frames, enh, reg, map_cloud, rec_stats, walls)
-        return MapResult(report, frames, reg, map_cloud, mesh, walls, traj)
+        return MapResult(report, frames, reg, map_cloud, mesh, walls, traj, scans)
 
     def _load(self) -> tuple[Trajectory, list[PosedRgbd]]:
         cfg = self.config
@@ -378,10 +380,11 @@ def assess_cloud_file(path: str | Path, config: CanopyConfig | None = None, grou
     return assess_canopy(cloud, config, ground_z=ground_z)
 
 
-def evaluate_against_truth(run_dir: Path, result: MapResult) -> dict[str, Any] | None:
-    """For a simulated run (``scene.json`` + ``capture.json`` or ``sim.json``): map- and mesh-to-truth
-    distances (RMS, m) against the scene's mesh. None for a real run."""
-    scene = _scene_of(run_dir)
+def evaluate_against_truth(run_dir: Path, result: MapResult, scene: Any = None) -> dict[str, Any] | None:
+    """For a simulated run (``scene.json`` + ``world.json``): map- and mesh-to-truth distances (RMS, m)
+    against the scene's mesh (``scene``: the run's ``eval.scene.Scene`` if already built, else rebuilt
+    from the files), and the registered cameras against ``groundtruth.tum``. None for a real run."""
+    scene = scene if scene is not None else _scene_of(run_dir)
     if scene is None:
         return None
     o3d = open3d()
@@ -392,6 +395,13 @@ def evaluate_against_truth(run_dir: Path, result: MapResult) -> dict[str, Any] |
         d = rc.compute_distance(o3d.core.Tensor(result.map_cloud.points.astype(np.float32))).numpy()
         out["map_rms_m"] = float(np.sqrt(np.mean(d**2)))
         out["map_median_m"] = float(np.median(d))
+    if result.registration is not None and result.scans:
+        # the same scans fused on the trajectory's poses: what registration changed
+        from mapping.register import fuse
+
+        seed_map = fuse(result.scans, result.registration.T_seed, result.registration.config["voxel_size_m"])
+        d = rc.compute_distance(o3d.core.Tensor(seed_map.points.astype(np.float32))).numpy()
+        out["map_seed_rms_m"] = float(np.sqrt(np.mean(d**2)))
     if result.mesh is not None and result.mesh.n_triangles:
         m = result.mesh.to_o3d()
         pts = np.asarray(m.sample_points_uniformly(min(200000, 20 * result.mesh.n_triangles)).points)
