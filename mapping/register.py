@@ -91,8 +91,9 @@ class RegisterConfig:
     """Voxel of the input scans and of the fused map, metres (smallest map voxel of any tier)."""
     max_iterations: int = 100
     """Maximum ICP iterations per tier."""
-    convergence: float = 1e-4
-    """ICP stops when the update's norm (rad and m together) falls below this."""
+    convergence: float = 1e-3
+    """ICP stops when the update's norm (rad and m together) falls below this (KISS-ICP's default is
+    1e-4; 1e-3, 1 mm / 0.06 deg, gives the same poses on the rendered rows in less time)."""
     max_points_per_voxel: int = 5
     """Points a voxel of a tier's map keeps (KISS-ICP's default is 20, for LiDAR; 1 cm RGB-D scans
     need fewer: 5 registers the 3 m row as well, 8.4 -> 5.8 s with plane_iterations 5)."""
