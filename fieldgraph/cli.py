@@ -107,7 +107,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="camera odometry: simulated (sim, the default block) or stereo VO on rendered images "
                         "(images: a smaller block, rendered once and cached; see docs/cli.md)")
     d.add_argument("--no-mapping", action="store_true",
-                   help="skip the mapping stage (side camera rendered over 8 m of the first corridor, then reconstruct)")
+                   help="skip the mapping stage (side camera rendered over 6 m of the first corridor, then reconstruct)")
     return p
 
 

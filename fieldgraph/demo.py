@@ -150,7 +150,7 @@ def _row_window(run_dir: Path, length_m: float, start_m: float = 4.0, corridor: 
     return float(gt.stamps[k[0]]), float(gt.stamps[k[-1]])
 
 
-def run_mapping(out: Path, preset: str, seed: int, length_m: float = 8.0, rate_hz: float = 2.0,
+def run_mapping(out: Path, preset: str, seed: int, length_m: float = 6.0, rate_hz: float = 2.0,
                 log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
     """The mapping stage of the demo: the side RGB-D camera rendered at ``rate_hz`` over ``length_m``
     of the first corridor of the ``preset`` run, then ``fieldgraph reconstruct`` on that run's
