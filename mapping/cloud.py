@@ -178,6 +178,31 @@ def _split(line: str) -> list[str]:
     return line.replace(",", " ").split()
 
 
+def _numeric_rows(p: Path, lines: list[str], start: int, ncols: tuple[int, ...], expected: str) -> NDArrayF:
+    """The numbers of ``lines[start:]`` (blank lines skipped) as an (N, C) array: the first row's
+    column count must be one of ``ncols`` (``expected`` says which in the error), every later row the
+    same. Raises DatasetError naming the line."""
+    rows: list[list[float]] = []
+    ncol = None
+    for k in range(start, len(lines)):
+        parts = _split(lines[k])
+        if not parts:
+            continue
+        if ncol is None or len(ncols) == 1:
+            if len(parts) not in ncols:
+                raise DatasetError(f"{p} line {k + 1}: expected {expected}, got {len(parts)}")
+            ncol = len(parts)
+        if len(parts) != ncol:
+            raise DatasetError(f"{p} line {k + 1}: expected {ncol} columns like the first row, got {len(parts)}")
+        try:
+            rows.append([float(x) for x in parts])
+        except ValueError:
+            raise DatasetError(f"{p} line {k + 1}: expected numbers, got {lines[k].strip()!r}") from None
+    if not rows:
+        raise DatasetError(f"{p}: the file holds no points")
+    return np.asarray(rows, dtype=np.float64)
+
+
 def read_text_cloud(path: str | os.PathLike[str]) -> Cloud:
     """Read an xyz text cloud (module docstring): ``x y z [r g b]`` per line, metres.
 
@@ -199,25 +224,7 @@ def read_text_cloud(path: str | os.PathLike[str]) -> Cloud:
         start = first
     except ValueError:
         start = first + 1  # a header line of column names
-    rows: list[list[float]] = []
-    ncol = None
-    for k in range(start, len(lines)):
-        parts = _split(lines[k])
-        if not parts:
-            continue
-        if ncol is None:
-            ncol = len(parts)
-            if ncol not in (3, 6):
-                raise DatasetError(f"{p} line {k + 1}: expected 3 columns (x y z) or 6 (x y z r g b), got {ncol}")
-        if len(parts) != ncol:
-            raise DatasetError(f"{p} line {k + 1}: expected {ncol} columns like the first row, got {len(parts)}")
-        try:
-            rows.append([float(x) for x in parts])
-        except ValueError:
-            raise DatasetError(f"{p} line {k + 1}: expected numbers, got {lines[k].strip()!r}") from None
-    if not rows:
-        raise DatasetError(f"{p}: the file holds no points")
-    a = np.asarray(rows, dtype=np.float64)
+    a = _numeric_rows(p, lines, start, (3, 6), "3 columns (x y z) or 6 (x y z r g b)")
     col = None
     if a.shape[1] == 6:
         col = a[:, 3:6]
@@ -243,20 +250,7 @@ def read_protolidar_csv(path: str | os.PathLike[str]) -> Cloud:
         raise DatasetError(f"{p}: not a readable PROTOLIDAR csv ({e})") from None
     if not lines or tuple(_split(lines[0])) != PROTOLIDAR_HEADER:
         raise DatasetError(f"{p} line 1: expected the header {','.join(PROTOLIDAR_HEADER)}")
-    rows: list[list[float]] = []
-    for k in range(1, len(lines)):
-        parts = _split(lines[k])
-        if not parts:
-            continue
-        if len(parts) != 3:
-            raise DatasetError(f"{p} line {k + 1}: expected 3 columns (V1, V2, V3), got {len(parts)}")
-        try:
-            rows.append([float(x) for x in parts])
-        except ValueError:
-            raise DatasetError(f"{p} line {k + 1}: expected numbers, got {lines[k].strip()!r}") from None
-    if not rows:
-        raise DatasetError(f"{p}: the file holds no points")
-    a = np.asarray(rows, dtype=np.float64)
+    a = _numeric_rows(p, lines, 1, (3,), "3 columns (V1, V2, V3)")
     pts = np.column_stack([a[:, 0] / 1000.0, a[:, 1] / 1000.0, a[:, 2]])
     echo = np.hypot(pts[:, 0], pts[:, 1]) < PROTOLIDAR_NO_RETURN_M
     logger.info("%s: %d of %d returns are the scanner's no-echo code and were dropped", p, int((~echo).sum()), len(pts))
