@@ -76,6 +76,15 @@ class VoConfig:
     """Bucketing grid columns."""
     klt_window_px: int = 21
     """KLT window side (px, odd)."""
+    klt_window_contracting_px: int | None = 9
+    """KLT window side (px, odd) of the temporal tracking while the camera moves backwards along its
+    optical axis (a rear camera driving forwards: the scene contracts in the image); None: always
+    ``klt_window_px``. A translation-only KLT window is biased by how the patch deforms between the
+    keyframe and the current image, and a contracting patch pulls in content from outside the
+    keyframe's window: on the rendered vineyard row the rear camera drifted 1.1-1.4 %, 0.04-0.05
+    deg/m with a 21 px window and 0.4-0.5 %, 0.014-0.019 deg/m with 9 px; the same rear images
+    played backwards (expanding) were as good with 21 px, and the front camera was worse with small
+    windows (docs/vo.md). Stereo matching keeps ``klt_window_px``."""
     klt_levels: int = 3
     """KLT pyramid levels above the base image (count)."""
     klt_iterations: int = 30
@@ -184,6 +193,9 @@ class VoConfig:
             raise ConfigError(
                 f"VoConfig: min_contrast and min_gradient must be >= 0, got {self.min_contrast}, {self.min_gradient}"
             )
+        w_c = self.klt_window_contracting_px
+        if w_c is not None and (w_c < 3 or w_c % 2 == 0):
+            raise ConfigError(f"VoConfig.klt_window_contracting_px: need an odd window >= 3 or None, got {w_c}")
         if self.klt_levels < 0 or self.klt_window_px % 2 == 0:
             raise ConfigError(f"VoConfig.klt_window_px/klt_levels: need an odd window and levels >= 0, got "
                               f"{self.klt_window_px}/{self.klt_levels}")  # fmt: skip
@@ -211,6 +223,8 @@ class VoStep:
     timings_ms: dict[str, float] = field(default_factory=dict)
     n_stereo: int = 0
     """Stereo points triangulated when this frame was made a keyframe (0 when it was not tried)."""
+    window_px: int = 0
+    """KLT window side the temporal track of this frame used (px; 0: nothing was tracked)."""
 
 
 @dataclass
@@ -249,6 +263,7 @@ class StereoVO:
         self._T_kf_prev = np.eye(4)
         self._n_detected = 0  # features at the last keyframe attempt (kept + new corners)
         self._n_stereo = 0  # stereo points of this frame's keyframe attempt
+        self._contracting = False  # the camera moves backwards along its optical axis (last measured)
 
     # --- public --------------------------------------------------------------------------------------
     def process(self, stamp: float, left: Image, right: Image) -> VoStep:
@@ -266,11 +281,13 @@ class StereoVO:
         self._prev_left = left
 
         self._n_stereo = 0
+        win = 0
 
         def finish(step: VoStep) -> VoStep:
             times["total"] = (time.perf_counter() - t0) * 1e3
             step.timings_ms = times
             step.n_stereo = self._n_stereo
+            step.window_px = win
             return step
 
         # 0. A blinded or textureless camera: report it, drop the keyframe, measure nothing.
@@ -289,12 +306,13 @@ class StereoVO:
 
         # 1. Track the features from the previous left image.
         ts = time.perf_counter()
+        win = self._temporal_window()
         from_kf = self.config.track_from == "keyframe" and kf.image is not None and kf.pts_kf is not None
         if from_kf:
             assert kf.image is not None and kf.pts_kf is not None
-            pts_curr, good = self._track(kf.image, left, kf.pts_kf, self._pts_prev)
+            pts_curr, good = self._track(kf.image, left, kf.pts_kf, self._pts_prev, win)
         else:
-            pts_curr, good = self._track(prev_left, left, self._pts_prev)
+            pts_curr, good = self._track(prev_left, left, self._pts_prev, window=win)
         times["track"] = (time.perf_counter() - ts) * 1e3
         n_tracked = int(good.sum())
         if n_tracked < self.config.min_tracked:
@@ -344,25 +362,42 @@ class StereoVO:
         return None
 
     # --- stages --------------------------------------------------------------------------------------
+    def _temporal_window(self) -> int:
+        """KLT window side for the temporal track of this frame: ``klt_window_contracting_px`` while the
+        camera moves backwards along its optical axis, else ``klt_window_px``.
+
+        The direction is that of the motion measured from the keyframe to the previous frame
+        (more than 2 cm, within 60 deg of -z); right after a new keyframe the last decision holds."""
+        c = self.config
+        t = self._T_kf_prev[:3, 3]
+        dist = float(np.linalg.norm(t))
+        if dist > 0.02:
+            self._contracting = bool(t[2] < -0.5 * dist)
+        if self._contracting and c.klt_window_contracting_px is not None:
+            return c.klt_window_contracting_px
+        return c.klt_window_px
+
     def _track(
-        self, img0: Image, img1: Image, pts0: npt.NDArray[np.float32], guess: npt.NDArray[np.float32] | None = None
+        self, img0: Image, img1: Image, pts0: npt.NDArray[np.float32], guess: npt.NDArray[np.float32] | None = None,
+        window: int | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
         """KLT ``pts0`` (N,2) from img0 to img1 with a forward-backward check: positions and a mask.
 
         ``guess`` (N,2): initial positions in img1 (``OPTFLOW_USE_INITIAL_FLOW``); the backward pass
-        then starts from ``pts0``.
+        then starts from ``pts0``. ``window``: KLT window side (px, odd); None: ``klt_window_px``.
         """
         if len(pts0) == 0:
             return pts0.copy(), np.zeros(0, bool)
+        klt = self._klt if window is None else dict(self._klt, winSize=(window, window))
         p0 = np.ascontiguousarray(pts0.reshape(-1, 1, 2), np.float32)
         if guess is None:
-            p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, None, **self._klt)  # type: ignore[call-overload]
-            p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, None, **self._klt)  # type: ignore[call-overload]
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, None, **klt)  # type: ignore[call-overload]
+            p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, None, **klt)  # type: ignore[call-overload]
         else:
             flag = cv2.OPTFLOW_USE_INITIAL_FLOW
             p1 = np.ascontiguousarray(guess.reshape(-1, 1, 2), np.float32).copy()
-            p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, p1, flags=flag, **self._klt)  # type: ignore[call-overload]
-            p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, p0.copy(), flags=flag, **self._klt)  # type: ignore[call-overload]
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, p1, flags=flag, **klt)  # type: ignore[call-overload]
+            p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, p0.copy(), flags=flag, **klt)  # type: ignore[call-overload]
         p1 = p1.reshape(-1, 2)
         fb = np.linalg.norm(p0b.reshape(-1, 2) - pts0, axis=1)
         h, w = img1.shape

@@ -121,6 +121,34 @@ def test_synthetic_motion_recovered(scene: PlaneScene, config: VoConfig) -> None
     assert np.degrees(float(se3.rot_angle(T_end_err[:3, :3]))) < 0.25
 
 
+@pytest.mark.parametrize("direction", [1.0, -1.0], ids=["forward", "backward"])
+def test_temporal_window_follows_the_motion(scene: PlaneScene, direction: float) -> None:
+    """Backwards along the optical axis (the scene contracts) the track uses the contracting window;
+    forwards the full one; either way the motion is measured (0.1 m/frame along z)."""
+    cfg = VoConfig()
+    vo = StereoVO(CAMERA, cfg)
+    windows = []
+    for k in range(8):
+        T = se3.make_T(Rotation.from_euler("y", 0.3 * k, degrees=True).as_matrix(), [0.0, 0.0, 2.0 + direction * 0.1 * k])
+        step = vo.process(0.1 * k, *scene.pair(T))
+        if k == 0:
+            continue
+        assert step.ok, f"step {k}: {step.reason}"
+        T_gt = se3.inv(se3.make_T(Rotation.from_euler("y", 0.3 * (k - 1), degrees=True).as_matrix(),
+                                  [0.0, 0.0, 2.0 + direction * 0.1 * (k - 1)])) @ T
+        assert np.linalg.norm(step.T_prev_curr[:3, 3] - T_gt[:3, 3]) < 0.01
+        windows.append(step.window_px)
+    # The first step after the first keyframe has no measured motion yet: the full window.
+    assert windows[0] == cfg.klt_window_px
+    want = cfg.klt_window_contracting_px if direction < 0 else cfg.klt_window_px
+    assert windows[2:] == [want] * len(windows[2:]), windows
+    vo_fixed = StereoVO(CAMERA, VoConfig(klt_window_contracting_px=None))
+    for k in range(4):
+        T = se3.make_T(t=[0.0, 0.0, 2.0 - 0.1 * k])
+        step = vo_fixed.process(0.1 * k, *scene.pair(T))
+    assert step.window_px == cfg.klt_window_px
+
+
 def test_blank_images_fail_with_reason(scene: PlaneScene) -> None:
     vo = StereoVO(CAMERA)
     left, right = scene.pair(_motion(0))
@@ -202,6 +230,8 @@ def test_config_validation() -> None:
         VoConfig(track_from="frame")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="presmooth_sigma_px"):
         VoConfig(presmooth_sigma_px=-1.0)
+    with pytest.raises(ConfigError, match="klt_window_contracting_px"):
+        VoConfig(klt_window_contracting_px=8)
 
 
 # --- real images: EuRoC V1_01 snippet, rotation against the integrated gyro -------------------------
