@@ -49,6 +49,7 @@ from typing import Any
 import cv2
 import numpy as np
 import numpy.typing as npt
+from _table import print_rows  # bench/_table.py (the benches run as scripts from bench/)
 
 from eval.multispectral import capture_row_ms, ndvi_capture_config
 from fieldgraph.ndvi_cmd import load_truth, run_ndvi, truth_arrays
@@ -207,16 +208,6 @@ def _bench_seed(base: Path, seed: int, length_m: float, rate_hz: float, sfm_cfg:
             "plants_in_row": n_measurable}
 
 
-def _print_table(rows: list[dict[str, Any]], title: str) -> None:
-    print(f"\n## {title}")
-    keys: list[str] = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    print(" | ".join(keys))
-    for r in rows:
-        print(" | ".join(f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in keys))
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
@@ -248,7 +239,7 @@ def main() -> int:
         for mode, g in r["georef"].items():
             geo_rows.append({"seed": r["seed"], "case": f"{mode}{' (ours)' if mode == 'bundle' else ' (Sim(3) only)'}",
                              "frames": r["frames"], "render_s": r["render_s"], **g})
-    _print_table(geo_rows, f"SfM on the RGN images, priors = truth + {RTK_SIGMA_M[0] * 100:.1f}/"
+    print_rows(geo_rows, f"SfM on the RGN images, priors = truth + {RTK_SIGMA_M[0] * 100:.1f}/"
                            f"{RTK_SIGMA_M[2] * 100:.0f} cm, orientation priors {ROT_SIGMA_DEG:.0f} deg, "
                            f"{a.length:.0f} m rows: camera-centre error vs truth (target 5 cm)")
     ndvi_rows = []
@@ -260,7 +251,7 @@ def main() -> int:
                           "mean_abs_err": float(e.mean()) if len(e) else float("nan"),
                           "max_abs_err": float(e.max()) if len(e) else float("nan"),
                           "within_0.05": float((e <= 0.05).mean()) if len(e) else float("nan")})
-    _print_table(ndvi_rows, f"per-plant NDVI vs ndvi_truth.json (median per plant; seeds {a.seeds}; plants: with an "
+    print_rows(ndvi_rows, f"per-plant NDVI vs ndvi_truth.json (median per plant; seeds {a.seeds}; plants: with an "
                             "NDVI / in row 1 of the block; plant_points: vegetation points in the plants' gates)")
     ours = [r for r in geo_rows if r["case"].startswith("bundle")]
     geo_ok = all(r["centre_rmse_m"] <= 0.05 for r in ours)

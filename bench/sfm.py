@@ -28,6 +28,7 @@ from typing import Any
 
 import gtsam
 import numpy as np
+from _table import print_rows  # bench/_table.py (the benches run as scripts from bench/)
 
 from mapping.sfm import PositionPriors, SfmConfig, SfmResult, run_sfm
 from slam import se3
@@ -172,16 +173,6 @@ def bench_row(work: Path, cfg: SfmConfig, seeds: int) -> list[dict[str, Any]]:
     return rows
 
 
-def _print(rows: list[dict[str, Any]], title: str) -> None:
-    print(f"\n## {title}")
-    keys: list[str] = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    print(" | ".join(keys))
-    for r in rows:
-        print(" | ".join(f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in keys))
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3, help="noise draws per prior case")
@@ -197,16 +188,16 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="bench_sfm_") as tmp:
         work = Path(tmp)
         rows, free = bench_balbianello(work, cfg)
-        _print(rows, "Balbianello (5 real photos, gtsam): all registered?  vs_bundler_pct = centre RMSE after "
+        print_rows(rows, "Balbianello (5 real photos, gtsam): all registered?  vs_bundler_pct = centre RMSE after "
                      "Sim(3) / centre spread")
         out["balbianello"] = rows
         rows = bench_priors(work, free, cfg, args.seeds)
-        _print(rows, f"Balbianello + synthetic priors (Sim(3) s_true=12.5 of the free model + noise; {args.seeds} "
+        print_rows(rows, f"Balbianello + synthetic priors (Sim(3) s_true=12.5 of the free model + noise; {args.seeds} "
                      "seeds): metric scale error (target < 1 % with RTK); ours = bundle")
         out["priors"] = rows
         if not args.no_row:
             rows = bench_row(work, cfg, args.seeds)
-            _print(rows, "rendered row, RGB side camera, priors = truth + 1.5/3 cm: camera-centre error vs truth "
+            print_rows(rows, "rendered row, RGB side camera, priors = truth + 1.5/3 cm: camera-centre error vs truth "
                          "(target 5 cm); ours = bundle")
             out["row"] = rows
     if args.json:
