@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -52,6 +52,7 @@ import numpy.typing as npt
 
 from mapping.detections import Detection
 from slam.camera import CameraModel
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, DatasetError
 
 logger = logging.getLogger(__name__)
@@ -135,19 +136,7 @@ class AppleDetectorConfig:
 
 def apple_detector_config_from_dict(doc: dict[str, Any], where: str = "apples") -> AppleDetectorConfig:
     """An :class:`AppleDetectorConfig` from a YAML/JSON mapping (unknown keys raise, naming them)."""
-    names = {f.name for f in fields(AppleDetectorConfig)}
-    unknown = sorted(set(doc) - names)
-    if unknown:
-        raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)}; expected {', '.join(sorted(names))}")
-    d = dict(doc)
-    try:
-        for key in ("hue_deg", "diameter_range_m", "depth_range_m"):
-            if key in d:
-                lo, hi = d[key]
-                d[key] = (float(lo), float(hi))
-        return AppleDetectorConfig(**d)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"{where}: malformed field ({e})") from None
+    return from_dict(AppleDetectorConfig, doc, where)
 
 
 # --------------------------------------------------------------------------------------------------

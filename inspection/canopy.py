@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -41,6 +41,7 @@ from scipy.ndimage import distance_transform_edt
 from scipy.spatial import Delaunay, QhullError
 
 from mapping.cloud import Cloud
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, FieldgraphError
 
 logger = logging.getLogger(__name__)
@@ -118,21 +119,7 @@ class CanopyConfig:
 
 def canopy_config_from_dict(doc: dict[str, Any], where: str = "canopy") -> CanopyConfig:
     """A :class:`CanopyConfig` from a YAML/JSON mapping (unknown keys raise, naming the field)."""
-    d = dict(doc)
-    try:
-        if "separation" in d:
-            sep = dict(d["separation"])
-            if "hue_deg" in sep:
-                sep["hue_deg"] = tuple(float(x) for x in sep["hue_deg"])
-            d["separation"] = SeparationConfig(**sep)
-        if "up" in d:
-            d["up"] = tuple(float(x) for x in d["up"])
-        return CanopyConfig(**d)
-    except TypeError as e:
-        names = ", ".join(f.name for f in fields(CanopyConfig))
-        sep_names = ", ".join(f.name for f in fields(SeparationConfig))
-        raise ConfigError(f"{where}: unknown or malformed field ({e}); expected {names} "
-                          f"(separation: {sep_names})") from None
+    return from_dict(CanopyConfig, doc, where)
 
 
 # --------------------------------------------------------------------------------------------------

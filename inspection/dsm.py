@@ -54,6 +54,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import interpolate, ndimage
 
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, DatasetError
 from slam.geodesy import Datum, utm_epsg
 
@@ -161,16 +162,7 @@ class DsmConfig:
 
 def dsm_config_from_dict(doc: dict[str, Any], where: str = "vines") -> DsmConfig:
     """A :class:`DsmConfig` from a YAML mapping (as in ``vines.json``'s ``config``); unknown keys raise."""
-    if not isinstance(doc, dict):
-        raise ConfigError(f"{where}: expected a mapping of DsmConfig fields, got {type(doc).__name__}")
-    names = set(DsmConfig.__dataclass_fields__)
-    unknown = sorted(set(doc) - names)
-    if unknown:
-        raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)}; expected fields {', '.join(sorted(names))}")
-    try:
-        return DsmConfig(**doc)
-    except TypeError as e:
-        raise ConfigError(f"{where}: malformed field ({e})") from None
+    return from_dict(DsmConfig, doc, where)
 
 
 # --------------------------------------------------------------------------------------------------

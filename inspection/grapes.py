@@ -47,7 +47,7 @@ Arrays in, arrays out: files and tables are the app's and the benches'.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import cv2
@@ -58,6 +58,7 @@ from scipy.spatial import ConvexHull, Delaunay, QhullError
 
 from mapping.detections import Detection
 from slam.camera import CameraModel
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, DatasetError
 
 logger = logging.getLogger(__name__)
@@ -259,18 +260,7 @@ class GrapeConfig:
 
 def grape_config_from_dict(doc: dict[str, Any], where: str = "grapes") -> GrapeConfig:
     """A :class:`GrapeConfig` from a YAML/JSON mapping (unknown keys raise, naming the field)."""
-    d = dict(doc)
-    try:
-        if "mask" in d:
-            m = dict(d["mask"])
-            if "hue_deg" in m:
-                m["hue_deg"] = tuple(float(x) for x in m["hue_deg"])
-            d["mask"] = GrapeMaskConfig(**m)
-        return GrapeConfig(**d)
-    except TypeError as e:
-        names = ", ".join(f.name for f in fields(GrapeConfig))
-        mask_names = ", ".join(f.name for f in fields(GrapeMaskConfig))
-        raise ConfigError(f"{where}: unknown or malformed field ({e}); expected {names} (mask: {mask_names})") from None
+    return from_dict(GrapeConfig, doc, where)
 
 
 # --------------------------------------------------------------------------------------------------

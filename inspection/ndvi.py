@@ -25,7 +25,7 @@ Algorithms only: arrays in, arrays out; files and figures live in ``fieldgraph.n
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -33,6 +33,7 @@ import numpy.typing as npt
 
 from slam import se3
 from slam.camera import CameraModel
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, DatasetError
 
 NDArrayF = npt.NDArray[np.float64]
@@ -121,25 +122,7 @@ class NdviConfig:
 
 def ndvi_config_from_dict(doc: dict[str, Any], where: str = "ndvi") -> NdviConfig:
     """An :class:`NdviConfig` from a mapping (YAML), ``layout`` nested; unknown keys raise ConfigError."""
-    if not isinstance(doc, dict):
-        raise ConfigError(f"{where}: expected a mapping of NdviConfig fields, got {type(doc).__name__}")
-    names = {f.name for f in fields(NdviConfig)}
-    bad = sorted(set(doc) - names)
-    if bad:
-        raise ConfigError(f"{where}: unknown field(s) {bad}; expected some of {sorted(names)}")
-    d = dict(doc)
-    try:
-        if "layout" in d:
-            lay = dict(d["layout"])
-            if lay.get("unmix") is not None:
-                lay["unmix"] = tuple(tuple(float(x) for x in row) for row in lay["unmix"])
-            d["layout"] = BandLayout(**lay)
-        for k in ("depth_range_m", "height_range_m"):
-            if k in d:
-                d[k] = (float(d[k][0]), float(d[k][1]))
-        return NdviConfig(**d)
-    except (TypeError, ValueError, IndexError) as e:
-        raise ConfigError(f"{where}: malformed field ({e})") from None
+    return from_dict(NdviConfig, doc, where)
 
 
 # --------------------------------------------------------------------------------------------------

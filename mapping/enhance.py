@@ -43,17 +43,17 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-import types
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal, get_args, get_origin
+from typing import Any, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
 
 from mapping.cloud import Cloud
 from slam.camera import CameraModel
+from slam.dataconf import from_dict
 from slam.errors import ConfigError
 from slam.o3d import open3d
 
@@ -278,49 +278,6 @@ def crop_for_camera(camera: CameraModel, border_fraction: float = 0.04, depth_mi
 # --------------------------------------------------------------------------------------------------
 # config from / to plain dicts (YAML, JSON)
 # --------------------------------------------------------------------------------------------------
-def _convert(tp: Any, value: Any, where: str) -> Any:
-    origin = get_origin(tp)
-    if origin is Literal:
-        if value not in get_args(tp):
-            raise ConfigError(f"{where} must be one of {'|'.join(map(str, get_args(tp)))}, got {value!r}")
-        return value
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in get_args(tp):
-            return None
-        inner = [a for a in get_args(tp) if a is not type(None)]
-        return _convert(inner[0], value, where)
-    if origin is tuple:
-        args = get_args(tp)
-        if not isinstance(value, list | tuple) or len(value) != len(args):
-            raise ConfigError(f"{where} must be a list of {len(args)} numbers, got {value!r}")
-        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} must be true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
-        return float(value)
-    raise ConfigError(f"{where}: unsupported type {tp!r}")  # pragma: no cover - a new field type
-
-
-def _step_from_dict(cls: type[Any], doc: Any, where: str, base: Any) -> Any:
-    if not isinstance(doc, dict):
-        raise ConfigError(f"{where} must be a mapping, got {doc!r}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(doc) - set(names))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(map(str, unknown))}; known: {', '.join(names)}")
-    kwargs = {k: _convert(hints[k], v, f"{where}.{k}") for k, v in doc.items()}
-    return dataclasses.replace(base, **kwargs)
-
-
 def enhance_config_from_dict(doc: dict[str, Any], where: str = "enhance") -> EnhanceConfig:
     """An :class:`EnhanceConfig` from a YAML / JSON mapping; every key optional.
 
@@ -335,19 +292,7 @@ def enhance_config_from_dict(doc: dict[str, Any], where: str = "enhance") -> Enh
     if preset not in ("camera", "file"):
         raise ConfigError(f"{where}.preset must be one of camera|file, got {preset!r}")
     base = EnhanceConfig() if preset == "camera" else EnhanceConfig.file_cloud()
-    hints = typing.get_type_hints(EnhanceConfig)
-    unknown = sorted(set(d) - set(STEPS))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(map(str, unknown))}; known: preset, {', '.join(STEPS)}")
-    steps = {}
-    try:
-        for name, sub in d.items():
-            steps[name] = _step_from_dict(hints[name], sub, f"{where}.{name}", getattr(base, name))
-        return dataclasses.replace(base, **steps)
-    except ConfigError as e:
-        msg = str(e)
-        # a step's own validation names "step.field"; prefix the caller's location once
-        raise ConfigError(msg if msg.startswith(where) else f"{where}.{msg}") from None
+    return from_dict(EnhanceConfig, d, where, base=base)
 
 
 def enhance_config_to_dict(cfg: EnhanceConfig) -> dict[str, Any]:

@@ -44,6 +44,7 @@ from scipy.optimize import linear_sum_assignment
 
 from mapping.detections import Detection, FrameDetections
 from slam.camera import CameraModel
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, DatasetError
 from slam.geodesy import Datum
 from slam.trajectory import atomic_write_text
@@ -155,19 +156,7 @@ class GeorefConfig:
 
 def georef_config_from_dict(doc: Mapping[str, Any], where: str = "georef") -> GeorefConfig:
     """A :class:`GeorefConfig` from a YAML mapping; unknown keys raise :class:`ConfigError`."""
-    if not isinstance(doc, Mapping):
-        raise ConfigError(f"{where}: expected a mapping of georef settings, got {type(doc).__name__}")
-    known = set(GeorefConfig.__dataclass_fields__)
-    unknown = sorted(set(doc) - known)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(map(str, unknown))}; expected some of {', '.join(sorted(known))}")
-    kw = dict(doc)
-    if "sphere_labels" in kw and isinstance(kw["sphere_labels"], list):
-        kw["sphere_labels"] = tuple(kw["sphere_labels"])
-    try:
-        return GeorefConfig(**kw)
-    except ConfigError as e:
-        raise ConfigError(f"{where}: {e}") from None
+    return from_dict(GeorefConfig, doc, where)
 
 
 # --- types ----------------------------------------------------------------------------------------

@@ -40,7 +40,7 @@ import os
 import struct
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -50,6 +50,7 @@ import numpy.typing as npt
 from mapping.cloud import Cloud, rgbd_to_cloud
 from mapping.frames import PosedRgbd
 from slam import se3
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, DatasetError
 from slam.o3d import open3d
 
@@ -160,24 +161,7 @@ class ReconstructConfig:
 
 def reconstruct_config_from_dict(doc: dict[str, Any], where: str = "reconstruct") -> ReconstructConfig:
     """A :class:`ReconstructConfig` from a (YAML) mapping; unknown keys and bad values raise ConfigError."""
-    if not isinstance(doc, dict):
-        raise ConfigError(f"{where}: expected a mapping of reconstruction settings, got {type(doc).__name__}")
-    known = {f.name for f in fields(ReconstructConfig)}
-    unknown = sorted(set(doc) - known)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; expected some of {', '.join(sorted(known))}")
-    kw = dict(doc)
-    if "bpa_radius_factors" in kw:
-        v = kw["bpa_radius_factors"]
-        if not isinstance(v, (list, tuple)) or not all(isinstance(x, (int, float)) for x in v):
-            raise ConfigError(f"{where}: bpa_radius_factors must be a list of numbers, got {v!r}")
-        kw["bpa_radius_factors"] = tuple(float(x) for x in v)
-    try:
-        return ReconstructConfig(**kw)
-    except ConfigError as e:
-        raise ConfigError(str(e).replace("reconstruct:", f"{where}:", 1)) from None
-    except TypeError as e:
-        raise ConfigError(f"{where}: {e}") from None
+    return from_dict(ReconstructConfig, doc, where)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -54,7 +54,7 @@ import logging
 import time
 import typing
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -63,6 +63,7 @@ from scipy.spatial import cKDTree
 
 from mapping.cloud import Cloud
 from slam import se3
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, DatasetError, FieldgraphError
 from slam.o3d import open3d
 
@@ -170,39 +171,10 @@ class RegisterConfig:
 
 def register_config_from_dict(doc: dict[str, Any], where: str = "register") -> RegisterConfig:
     """A :class:`RegisterConfig` from a YAML/JSON mapping; unknown keys and wrong types raise ConfigError."""
-    if not isinstance(doc, dict):
-        raise ConfigError(f"{where}: expected a mapping of register settings, got {type(doc).__name__}")
-    hints = typing.get_type_hints(RegisterConfig)
-    names = [f.name for f in fields(RegisterConfig)]
-    unknown = sorted(set(doc) - set(names))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(names)}")
-    kwargs: dict[str, Any] = {}
-    for key, value in doc.items():
-        tp = hints[key]
-        if key == "distances_m":
-            if isinstance(value, int | float) and not isinstance(value, bool):
-                value = [value]
-            if not isinstance(value, list | tuple) or not all(
-                    isinstance(x, int | float) and not isinstance(x, bool) for x in value):
-                raise ConfigError(f"{where}.{key}: expected a list of distances in metres, got {value!r}")
-            kwargs[key] = tuple(float(x) for x in value)
-        elif tp is float:
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise ConfigError(f"{where}.{key}: expected a number, got {value!r}")
-            kwargs[key] = float(value)
-        elif tp is int:
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"{where}.{key}: expected an integer, got {value!r}")
-            kwargs[key] = value
-        else:  # the Literal choices: validated by the dataclass
-            if not isinstance(value, str):
-                raise ConfigError(f"{where}.{key}: expected a string, got {value!r}")
-            kwargs[key] = value
-    try:
-        return RegisterConfig(**kwargs)
-    except ConfigError as e:
-        raise ConfigError(f"{where}: {str(e).removeprefix('register: ')}") from None
+    d = dict(doc) if isinstance(doc, dict) else doc
+    if isinstance(d, dict) and isinstance(d.get("distances_m"), int | float) and not isinstance(d["distances_m"], bool):
+        d["distances_m"] = [d["distances_m"]]  # one distance may be given bare
+    return from_dict(RegisterConfig, d, where)
 
 
 # --------------------------------------------------------------------------------------------------

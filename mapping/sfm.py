@@ -43,6 +43,7 @@ import numpy.typing as npt
 
 from slam import se3
 from slam.camera import CameraModel
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, DatasetError
 from slam.geodesy import Datum
 from slam.gnss import GnssConfig, fix_sigmas, gnss_only_trajectory
@@ -127,13 +128,7 @@ class SfmConfig:
 
 def sfm_config_from_dict(doc: dict[str, Any], where: str = "sfm") -> SfmConfig:
     """An :class:`SfmConfig` from a YAML/JSON mapping; unknown keys raise :class:`ConfigError`."""
-    if not isinstance(doc, dict):
-        raise ConfigError(f"{where}: expected a mapping of SfmConfig fields, got {type(doc).__name__}")
-    known = set(SfmConfig.__dataclass_fields__)
-    extra = sorted(set(doc) - known)
-    if extra:
-        raise ConfigError(f"{where}: unknown field(s) {', '.join(extra)}; known: {', '.join(sorted(known))}")
-    return SfmConfig(**doc)
+    return from_dict(SfmConfig, doc, where)
 
 
 @dataclass

@@ -26,6 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from mapping.georef import Track, check_point_geometry, check_utm_epsg
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, DatasetError
 from slam.geodesy import Datum
 from slam.trajectory import atomic_write_text
@@ -68,19 +69,7 @@ class YieldConfig:
 
 def yield_config_from_dict(doc: Mapping[str, Any], where: str = "yield") -> YieldConfig:
     """A :class:`YieldConfig` from a YAML mapping; unknown keys raise :class:`ConfigError`."""
-    if not isinstance(doc, Mapping):
-        raise ConfigError(f"{where}: expected a mapping of yield settings, got {type(doc).__name__}")
-    known = set(YieldConfig.__dataclass_fields__)
-    unknown = sorted(set(doc) - known)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(map(str, unknown))}; expected some of {', '.join(sorted(known))}")
-    kw = dict(doc)
-    if isinstance(kw.get("labels"), list):
-        kw["labels"] = tuple(kw["labels"])
-    try:
-        return YieldConfig(**kw)
-    except ConfigError as e:
-        raise ConfigError(f"{where}: {e}") from None
+    return from_dict(YieldConfig, doc, where)
 
 
 @dataclass

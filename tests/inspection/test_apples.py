@@ -167,7 +167,7 @@ def test_bad_input_and_config() -> None:
         AppleDetectorConfig(diameter_range_m=(0.1, 0.05))
     with pytest.raises(ConfigError, match="min_fill"):
         AppleDetectorConfig(min_fill=1.5)
-    with pytest.raises(ConfigError, match="unknown field.*hue"):
+    with pytest.raises(ConfigError, match="unknown key.*hue"):
         apple_detector_config_from_dict({"hue": [0, 40]})
     cfg = apple_detector_config_from_dict({"hue_deg": [-10, 40], "diameter_range_m": [0.05, 0.1]})
     assert cfg.hue_deg == (-10.0, 40.0) and cfg.diameter_range_m == (0.05, 0.1)

@@ -153,7 +153,7 @@ def test_bad_inputs_raise(tmp_path: Path) -> None:
         DsmConfig(missing_max_ratio=0.9, affected_max_ratio=0.8)
     with pytest.raises(ConfigError, match="open_px"):
         DsmConfig(open_px=2.5)  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match="unknown field.*bogus"):
+    with pytest.raises(ConfigError, match="unknown key.*bogus"):
         dsm_config_from_dict({"bogus": 1})
     with pytest.raises(ConfigError, match="plant_spacing_m is needed"):
         classify_vines(Dsm(np.where(_stripes(20.0, size_m=10.0), 1.5, 0.0), (0.0, 0.0), 0.05))

@@ -332,7 +332,7 @@ def test_config_validation_and_from_dict() -> None:
         GrapeMaskConfig(hue_deg=(300.0, 200.0))
     cfg = grape_config_from_dict({"density_g_per_ml": 1.1, "mask": {"hue_deg": [200, 330]}})
     assert cfg.density_g_per_ml == 1.1 and cfg.mask.hue_deg == (200.0, 330.0)
-    with pytest.raises(ConfigError, match="unknown or malformed field"):
+    with pytest.raises(ConfigError, match="unknown key.*densty"):
         grape_config_from_dict({"densty": 1.0})
     # the weight follows the density
     depth, label = ellipsoid_depth(SEPARATE[:1])

@@ -179,7 +179,7 @@ def test_config_from_dict_and_voxels() -> None:
     cfg = ndvi_config_from_dict({"layout": {"red": 2, "green": 1, "nir": 0}, "veg_min_ndvi": 0.3,
                                  "height_range_m": [0.5, 2.5]})
     assert cfg.layout.nir == 0 and cfg.height_range_m == (0.5, 2.5)
-    with pytest.raises(ConfigError, match="unknown field"):
+    with pytest.raises(ConfigError, match="unknown key.*veg_ndvi"):
         ndvi_config_from_dict({"veg_ndvi": 0.3})
     with pytest.raises(ConfigError):
         NdviConfig(height_range_m=(2.0, 1.0))

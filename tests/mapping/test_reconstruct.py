@@ -252,7 +252,7 @@ def test_config_is_validated() -> None:
         rec.ReconstructConfig(fusion="concat")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="run.yaml reconstruct: unknown key"):
         rec.reconstruct_config_from_dict({"voxel": 0.01}, "run.yaml reconstruct")
-    with pytest.raises(ConfigError, match="cfg: depth_min_m"):
+    with pytest.raises(ConfigError, match="cfg: .*depth_min_m"):
         rec.reconstruct_config_from_dict({"depth_min_m": 3.0, "depth_max_m": 2.0}, "cfg")
     cfg = rec.reconstruct_config_from_dict({"bpa_radius_factors": [1, 2, 4], "fusion": "keyframes"})
     assert cfg.bpa_radius_factors == (1.0, 2.0, 4.0) and cfg.fusion == "keyframes"

@@ -158,7 +158,7 @@ def test_config_validation() -> None:
         SfmConfig(loop_detection=True)
     with pytest.raises(ConfigError, match="max_num_features"):
         SfmConfig(max_num_features=0)
-    with pytest.raises(ConfigError, match="unknown field.*feature_count"):
+    with pytest.raises(ConfigError, match="unknown key.*feature_count"):
         sfm_config_from_dict({"feature_count": 3})
     assert sfm_config_from_dict({"matching": "sequential"}).matching == "sequential"
 
