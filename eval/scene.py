@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -36,6 +36,7 @@ import numpy.typing as npt
 
 from eval.tag_render import APRILTAG_CELLS, _apriltag_texture, _qr_texture
 from eval.world import POST_RADIUS_M, World, points_in_polygon
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, DatasetError
 from slam.trajectory import atomic_write_text
 
@@ -218,24 +219,7 @@ class SceneConfig:
 
 def scene_config_from_dict(doc: dict[str, Any], where: str = "scene") -> SceneConfig:
     """Rebuild a :class:`SceneConfig` from ``dataclasses.asdict`` output (as stored in scene.json)."""
-    d = dict(doc)
-    try:
-        for crop in ("vineyard", "orchard"):
-            if crop in d:
-                c = dict(d[crop])
-                for k in ("gap_radius_m", "fruit_size_m", "wire_heights_m"):
-                    if k in c:
-                        c[k] = tuple(float(x) for x in c[k])
-                d[crop] = CropConfig(**c)
-        if "gaps" in d:
-            d["gaps"] = tuple((int(g[0]), float(g[1]), float(g[2]), float(g[3])) for g in d["gaps"])
-        if "looks" in d:
-            d["looks"] = {k: MaterialLook(tuple(v["dark_rgb"]), tuple(v["light_rgb"]), float(v["tile_m"]),  # type: ignore[arg-type]
-                                          float(v.get("tint", 0.0))) for k, v in d["looks"].items()}
-        return SceneConfig(**d)
-    except (TypeError, KeyError) as e:
-        names = ", ".join(f.name for f in fields(SceneConfig))
-        raise ConfigError(f"{where}: unknown or malformed field ({e}); expected fields {names}") from None
+    return from_dict(SceneConfig, doc, where)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import logging
 import os
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -32,6 +32,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from slam import se3
+from slam.dataconf import from_dict
 from slam.errors import ConfigError, DatasetError
 from slam.geodesy import Datum
 from slam.trajectory import Trajectory, atomic_write_text
@@ -168,19 +169,10 @@ class BlockConfig:
 
 def block_config_from_dict(doc: dict[str, Any], where: str = "block") -> BlockConfig:
     """Rebuild a :class:`BlockConfig` from ``dataclasses.asdict`` output (as stored in world.json)."""
-    d = dict(doc)
-    try:
-        terrain = TerrainConfig(**d.pop("terrain", {}))
-        datum_doc = d.pop("datum", None)
-        datum = _default_datum() if datum_doc is None else Datum(**datum_doc)
-        if "qr_rows" in d:
-            d["qr_rows"] = tuple(int(r) for r in d["qr_rows"])
-        if d.get("net_rows") is not None:
-            d["net_rows"] = (int(d["net_rows"][0]), int(d["net_rows"][1]))
-        return BlockConfig(terrain=terrain, datum=datum, **d)
-    except TypeError as e:
-        names = ", ".join(f.name for f in fields(BlockConfig))
-        raise ConfigError(f"{where}: unknown or malformed field ({e}); expected fields {names}") from None
+    d = dict(doc) if isinstance(doc, dict) else doc
+    if isinstance(d, dict) and d.get("datum", 0) is None:
+        del d["datum"]  # null: the default datum
+    return from_dict(BlockConfig, d, where)
 
 
 # --------------------------------------------------------------------------------------------------
