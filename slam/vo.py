@@ -9,7 +9,9 @@ Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
    KLT), then KLT (pyramidal Lucas-Kanade) carries the 2D features from the keyframe's left image
    into the current one, the previous frame's positions as the initial guess, with a
    forward-backward check (``track_from='previous'`` chains frame-to-frame instead); each feature
-   keeps the 3D point it was given at its keyframe.
+   keeps the 3D point it was given at its keyframe. The window is ``klt_window_px``, or the smaller
+   ``klt_window_contracting_px`` while the camera moves backwards along its optical axis (the scene
+   contracts in the image, which biases a large window: docs/vo.md).
 2. *Pose*: ``cv2.solvePnPRansac`` (keyframe 3D points, current 2D points) then
    ``cv2.solvePnPRefineLM`` on the inliers gives ``T_kf_curr``; the step reported is
    ``T_prev_curr = inv(T_kf_prev) @ T_kf_curr``. Measuring against the keyframe rather than the
