@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -36,6 +37,7 @@ from slam import se3  # noqa: E402
 from slam.build import GraphConfig, GraphInputs, build_graph  # noqa: E402
 from slam.datasets import RunFolder  # noqa: E402
 from slam.trajectory import Trajectory  # noqa: E402
+from slam.vo import VoConfig  # noqa: E402
 
 ROW_M = 60.0
 LENGTHS = (10.0, 20.0, 30.0, 40.0, 50.0)
@@ -74,6 +76,38 @@ def _drift(est: Trajectory, gt: Trajectory, t0: float, t1: float) -> dict[str, f
     return {"trans_pct": d["trans_pct"], "rot_deg_per_m": d["rot_deg_per_m"], "n": d["n_segments"]}
 
 
+def keyframe_step_errors(v: Any, gt: Trajectory, T_base_cam: Any, t0: float, t1: float) -> dict[str, Any]:
+    """The VO's motion from each keyframe to the next against the truth, inside ``[t0, t1]``.
+
+    Per step: the rotation error as a rotation vector in the camera's axes (deg; x right, y down,
+    z forward: pitch, yaw, roll) and the translation error (mm). A bias shows as a mean that the
+    scatter does not explain: ``|sum|`` of n steps against ``std * sqrt(n)`` for a random walk."""
+    cam_T = gt.interpolate(v.stamps).poses @ T_base_cam
+    errs = []
+    last, T_acc = None, np.eye(4)
+    for i in range(len(v.stamps)):
+        if not (t0 <= v.stamps[i] <= t1):
+            last, T_acc = None, np.eye(4)
+            continue
+        if last is not None:
+            T_acc = T_acc @ v.T_prev_curr[i]
+        if not v.ok[i] and last is not None:
+            last, T_acc = None, np.eye(4)  # a failed step: no motion across it
+            continue
+        if v.keyframe[i]:
+            if last is not None:
+                E = se3.inv(se3.inv(cam_T[last]) @ cam_T[i]) @ T_acc
+                rv = Rotation.from_matrix(E[:3, :3]).as_rotvec()
+                errs.append(np.r_[np.degrees(rv), E[:3, 3] * 1e3, np.linalg.norm((se3.inv(cam_T[last]) @ cam_T[i])[:3, 3])])
+            last, T_acc = i, np.eye(4)
+    e = np.array(errs).reshape(-1, 7)
+    n = len(e)
+    return {"n": n, "step_m": float(e[:, 6].mean()) if n else float("nan"),
+            "rot_mean_deg": e[:, :3].mean(0).tolist(), "rot_std_deg": e[:, :3].std(0).tolist(),
+            "rot_sum_deg": e[:, :3].sum(0).tolist(), "rot_random_walk_deg": (e[:, :3].std(0) * np.sqrt(n)).tolist(),
+            "trans_mean_mm": e[:, 3:6].mean(0).tolist(), "trans_std_mm": e[:, 3:6].std(0).tolist()}
+
+
 def _seg(d: dict[str, Any]) -> dict[str, float]:
     return {"trans_pct": d["trans_pct"], "rot_deg_per_m": d["rot_deg_per_m"], "n": d["n_segments"]}
 
@@ -90,7 +124,7 @@ def _dual(odoms: list[Any], gt: Trajectory) -> tuple[Trajectory, Any]:
     return Trajectory(traj.stamps, np.einsum("ij,njk->nik", T_fix, traj.poses)), rep
 
 
-def run_case(out: Path, seed: int, blind_front: bool, reuse: bool = False) -> dict[str, Any]:
+def run_case(out: Path, seed: int, blind_front: bool, reuse: bool = False, config: VoConfig | None = None) -> dict[str, Any]:
     block, sim = _setup(blind_front)
     run_dir = out / ("blind_front" if blind_front else "clear")
     t0 = time.perf_counter()
@@ -102,7 +136,7 @@ def run_case(out: Path, seed: int, blind_front: bool, reuse: bool = False) -> di
     run = RunFolder(run_dir)
     gt = run.groundtruth()
     t0 = time.perf_counter()
-    vos = image_vo.run_image_vo(run)
+    vos = image_vo.run_image_vo(run, config=config)
     t_vo = time.perf_counter() - t0
     odoms = [v.odometry(run.rig.cameras[v.camera].T_base_cam) for v in vos]
     dual, rep = _dual(odoms, gt)
@@ -115,6 +149,8 @@ def run_case(out: Path, seed: int, blind_front: bool, reuse: bool = False) -> di
             "fps": s["fps"], "failed": s["n_steps_failed"], "failures": s["failures_by_reason"],
             **{name: _seg(image_vo.vo_drift(o, gt, LENGTHS, (a, b))) for name, a, b in passes},
             "both": _seg(image_vo.vo_drift(o, gt, LENGTHS, (passes[0][1], passes[1][2]))),
+            "keyframe_steps": {name: keyframe_step_errors(v, gt, run.rig.cameras[v.camera].T_base_cam, a, b)
+                               for name, a, b in passes},
         }
     res["dual"] = {name: _drift(dual, gt, a, b) for name, a, b in passes}
     res["dual"]["both"] = _drift(dual, gt, passes[0][1], passes[1][2])
@@ -127,9 +163,13 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("/tmp/fieldgraph_vo_row"))
     ap.add_argument("--reuse", action="store_true", help="keep run folders already rendered under --out")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--no-fixed-window", action="store_true",
+                    help="skip the comparison run with one KLT window for every motion (klt_window_contracting_px None)")
     args = ap.parse_args()
     clear = run_case(args.out, args.seed, blind_front=False, reuse=args.reuse)
     blind = run_case(args.out, args.seed, blind_front=True, reuse=args.reuse)
+    fixed = None if args.no_fixed_window else run_case(args.out, args.seed, blind_front=False, reuse=True,
+                                                       config=VoConfig(klt_window_contracting_px=None))
     print(f"Stereo VO on a rendered {ROW_M:.0f} m row, up and back, 640x480 at 10 Hz, seed {args.seed}")
     rendered = "reused" if clear["render_s"] != clear["render_s"] else f"{clear['render_s']:.0f} s"
     print(f"render {rendered}, VO {clear['vo_s']:.0f} s (2 cameras, 2 processes)\n")
@@ -149,8 +189,28 @@ def main() -> int:
           f"failed steps: {blind['cameras']['cam_front']['failures']}): dual drift {deg:+.1%} (target <= +20 %)")
     speeds = ", ".join(f"{k} {c['fps']:.1f} fps" for k, c in clear["cameras"].items())
     print(f"VO speed: {speeds}")
+    print("\nper keyframe step against the truth (camera axes x right, y down, z forward; rotation deg, translation mm):")
+    print(f"{'camera':<11}{'pass':<6}{'steps':>6}{'m/step':>7}  {'rot mean x y z':<26}{'rot std':<24}"
+          f"{'|sum| / random walk':<26}{'trans mean z':>12}")
+    for cam, c in clear["cameras"].items():
+        for p, k in c["keyframe_steps"].items():
+            ratio = np.abs(k["rot_sum_deg"]) / np.maximum(k["rot_random_walk_deg"], 1e-12)
+            print(f"{cam:<11}{p:<6}{k['n']:>6}{k['step_m']:>7.2f}  {' '.join(f'{x:+.4f}' for x in k['rot_mean_deg']):<26}"
+                  f"{' '.join(f'{x:.4f}' for x in k['rot_std_deg']):<24}{' '.join(f'{x:.1f}' for x in ratio):<26}"
+                  f"{k['trans_mean_mm'][2]:>+12.2f}")
+    if fixed is not None:
+        print("\none KLT window for every motion (klt_window_contracting_px None), same images:")
+        for cam, c in fixed["cameras"].items():
+            drift = [f"{p} {c[p]['trans_pct']:.3f} % {c[p]['rot_deg_per_m']:.4f} deg/m" for p in ("up", "back")]
+            print(f"  {cam:<11} " + "  ".join(drift))
+        print("  dual        " + "  ".join(f"{p} {fixed['dual'][p]['trans_pct']:.3f} %" for p in ("up", "back")))
+        for cam, c in fixed["cameras"].items():
+            k = c["keyframe_steps"]["up"]
+            print(f"  {cam:<11} up keyframe steps {k['n']}: rot mean {' '.join(f'{x:+.4f}' for x in k['rot_mean_deg'])} deg, "
+                  f"trans z mean {k['trans_mean_mm'][2]:+.2f} mm")
     if args.json:
-        args.json.write_text(json.dumps({"clear": clear, "blind_front": blind, "degradation": deg}, indent=1))
+        args.json.write_text(json.dumps({"clear": clear, "blind_front": blind, "degradation": deg, "fixed_window": fixed},
+                                        indent=1))
     return 0
 
 

@@ -52,6 +52,8 @@ class CameraVo:
     n_inliers: npt.NDArray[np.int64]
     timings_ms: dict[str, list[float]] = field(default_factory=dict)
     unpaired: int = 0
+    keyframe: npt.NDArray[np.bool_] | None = None
+    """(N,) the frame became a keyframe (None: not recorded)."""
 
     def odometry(self, T_base_cam: NDArrayF) -> CameraOdometry:
         return CameraOdometry.from_steps(self.source, self.stamps, self.T_prev_curr, self.ok, T_base_cam, self.cov)
@@ -132,6 +134,7 @@ def _run_camera(run_path: str, camera: str, config: VoConfig) -> dict[str, Any]:
     cov = np.zeros((n, 6, 6))
     ok = np.zeros(n, dtype=bool)
     inl = np.zeros(n, dtype=np.int64)
+    kf = np.zeros(n, dtype=bool)
     reasons: list[str] = []
     timings: dict[str, list[float]] = {}
     for i in range(n):
@@ -140,13 +143,14 @@ def _run_camera(run_path: str, camera: str, config: VoConfig) -> dict[str, Any]:
         T[i] = step.T_prev_curr
         ok[i] = step.ok
         inl[i] = step.n_inliers
+        kf[i] = step.keyframe
         if step.cov is not None:
             cov[i] = step.cov
         reasons.append(step.reason)
         for k, v in step.timings_ms.items():
             timings.setdefault(k, []).append(v)
     return {"stamps": src.stamps.copy(), "T": T, "ok": ok, "cov": cov, "reasons": reasons, "inliers": inl,
-            "timings": timings, "unpaired": src.unpaired}
+            "timings": timings, "unpaired": src.unpaired, "keyframe": kf}
 
 
 def run_image_vo(run: RunFolder, cameras: Sequence[str] | None = None, config: VoConfig | None = None,
@@ -176,7 +180,7 @@ def run_image_vo(run: RunFolder, cameras: Sequence[str] | None = None, config: V
     for c in cams:
         r = _CACHE[keys[c]]
         out.append(CameraVo(c, source_name(c), r["stamps"], r["T"], r["ok"], r["cov"], r["reasons"], r["inliers"],
-                            r["timings"], r["unpaired"]))
+                            r["timings"], r["unpaired"], r["keyframe"]))
     return out
 
 
