@@ -78,14 +78,6 @@ def add_align_parser(subparsers: Any) -> argparse.ArgumentParser:
     return a
 
 
-def _parse_datum(text: str) -> Datum:
-    try:
-        lat, lon, alt = (float(x) for x in text.split(","))
-    except ValueError:
-        raise ConfigError(f"--datum: expected LAT,LON,ALT in degrees and metres, got {text!r}") from None
-    return Datum(lat, lon, alt)
-
-
 def _config(args: argparse.Namespace) -> AlignConfig:
     icp = IcpConfig(method=args.icp, max_correspondence_m=args.max_dist, voxel_m=args.voxel,
                     robust_kernel=args.kernel, kernel_k_m=args.kernel_k)
@@ -142,7 +134,7 @@ def cmd_align(args: argparse.Namespace) -> int:
     out: Path = args.out
     if out.exists() and not out.is_dir():
         raise DatasetError(f"{out}: the output path exists and is not a folder")
-    datum = _parse_datum(args.datum) if args.datum else None
+    datum = Datum.parse(args.datum) if args.datum else None
     pairs = None
     if args.pairs is not None:
         if not args.pairs.is_file():

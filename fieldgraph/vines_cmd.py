@@ -108,14 +108,6 @@ def sim_to_dsm(sim: Any, source: str = "<simulated DSM>") -> Dsm:
     return Dsm(sim.heights, sim.origin_xy, sim.cell_m, None, sim.world.datum, source)
 
 
-def _parse_datum(text: str) -> Datum:
-    try:
-        lat, lon, alt = (float(x) for x in text.split(","))
-    except ValueError:
-        raise ConfigError(f"--datum: expected LAT,LON,ALT in degrees and metres, got {text!r}") from None
-    return Datum(lat, lon, alt)
-
-
 def _load_input(args: argparse.Namespace) -> tuple[Dsm, PlantingLayout | None, Any, str]:
     """The DSM, the planting layout (if known), the world for scoring (simulated runs) and a description."""
     p: Path = args.input
@@ -123,7 +115,7 @@ def _load_input(args: argparse.Namespace) -> tuple[Dsm, PlantingLayout | None, A
         raise DatasetError(f"{p}: no such run folder, GeoTIFF or point-cloud file")
     if not (np.isfinite(args.cell) and args.cell > 0):
         raise ConfigError(f"--cell: the DSM cell size must be > 0 metres, got {args.cell}")
-    datum = _parse_datum(args.datum) if args.datum else None
+    datum = Datum.parse(args.datum) if args.datum else None
     if p.is_dir():
         return _load_run(p, args.cell)
     suffix = p.suffix.lower()

@@ -52,6 +52,15 @@ class Datum:
         if not np.isfinite(self.alt):
             raise ConfigError(f"datum: alt must be finite, got {self.alt}")
 
+    @classmethod
+    def parse(cls, text: str, where: str = "--datum") -> Datum:
+        """A datum from ``"LAT,LON,ALT"`` (degrees, degrees, metres), as a command line gives it."""
+        try:
+            lat, lon, alt = (float(x) for x in text.split(","))
+        except ValueError:
+            raise ConfigError(f"{where}: expected LAT,LON,ALT in degrees and metres, got {text!r}") from None
+        return cls(lat, lon, alt)
+
     @property
     def utm_epsg(self) -> int:
         return utm_epsg(self.lat, self.lon)
