@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -96,9 +95,9 @@ def keyframe_step_errors(v: Any, gt: Trajectory, T_base_cam: Any, t0: float, t1:
             continue
         if v.keyframe[i]:
             if last is not None:
-                E = se3.inv(se3.inv(cam_T[last]) @ cam_T[i]) @ T_acc
-                rv = Rotation.from_matrix(E[:3, :3]).as_rotvec()
-                errs.append(np.r_[np.degrees(rv), E[:3, 3] * 1e3, np.linalg.norm((se3.inv(cam_T[last]) @ cam_T[i])[:3, 3])])
+                T_true = se3.inv(cam_T[last]) @ cam_T[i]
+                E = se3.inv(T_true) @ T_acc
+                errs.append(np.r_[np.degrees(se3.log_se3(E)[:3]), E[:3, 3] * 1e3, np.linalg.norm(T_true[:3, 3])])
             last, T_acc = i, np.eye(4)
     e = np.array(errs).reshape(-1, 7)
     n = len(e)

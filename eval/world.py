@@ -170,7 +170,7 @@ class BlockConfig:
 def block_config_from_dict(doc: dict[str, Any], where: str = "block") -> BlockConfig:
     """Rebuild a :class:`BlockConfig` from ``dataclasses.asdict`` output (as stored in world.json)."""
     d = dict(doc) if isinstance(doc, dict) else doc
-    if isinstance(d, dict) and d.get("datum", 0) is None:
+    if isinstance(d, dict) and "datum" in d and d["datum"] is None:
         del d["datum"]  # null: the default datum
     return from_dict(BlockConfig, d, where)
 

@@ -53,7 +53,7 @@ import numpy.typing as npt
 
 from mapping.cloud import Cloud
 from slam.camera import CameraModel
-from slam.dataconf import from_dict
+from slam.dataconf import from_dict, to_dict
 from slam.errors import ConfigError
 from slam.o3d import open3d
 
@@ -297,11 +297,8 @@ def enhance_config_from_dict(doc: dict[str, Any], where: str = "enhance") -> Enh
 
 def enhance_config_to_dict(cfg: EnhanceConfig) -> dict[str, Any]:
     """The resolved config as a plain mapping (every field; tuples as lists), to save beside outputs."""
-    def plain(v: Any) -> Any:
-        return list(v) if isinstance(v, tuple) else v
-
-    return {name: {f.name: plain(getattr(getattr(cfg, name), f.name)) for f in dataclasses.fields(getattr(cfg, name))}
-            for name in STEPS}
+    result: dict[str, Any] = to_dict(cfg)
+    return result
 
 
 # --------------------------------------------------------------------------------------------------
