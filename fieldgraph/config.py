@@ -50,17 +50,24 @@ def load_config(path: str | os.PathLike[str] | None) -> OptimizeConfig:
     return result
 
 
+def read_yaml(path: str | os.PathLike[str], what: str = "config") -> Any:
+    """The document in a YAML file (None when it is empty); ConfigError naming the file when it is
+    missing (``no such <what> file``) or not YAML."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: no such {what} file")
+    try:
+        return yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: not valid YAML ({e})") from None
+
+
 def load_yaml_config(cls: type[Any], path: str | os.PathLike[str] | None) -> Any:
     """Dataclass ``cls`` from a YAML file (every key optional, unknown keys raise), or ``cls()``."""
     if path is None:
         return cls()
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"{p}: no such config file")
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: not valid YAML ({e})") from None
+    data = read_yaml(p) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping at top level")
     return from_dict(cls, data, str(p))
@@ -76,12 +83,7 @@ def read_yaml_section(path: str | os.PathLike[str] | None, section: str) -> dict
     if path is None:
         return {}
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"{p}: no such config file")
-    try:
-        doc = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: not valid YAML ({e})") from None
+    doc = read_yaml(p) or {}
     if isinstance(doc, dict) and isinstance(doc.get(section), dict):
         doc = doc[section]
     if not isinstance(doc, dict):

@@ -18,8 +18,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from mapping.plan import (
     FootprintReport,
     footprint_report,
@@ -62,15 +60,6 @@ def _fov_m(args: argparse.Namespace) -> float:
     return visible_length_m(args.hfov_deg, args.distance_m)
 
 
-def _load_layout(path: Path) -> Any:
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such layout file")
-    try:
-        return yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML ({e})") from None
-
-
 def _write_png(path: Path, rep: FootprintReport) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -104,7 +93,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
         if args.speed is not None:
             print(f"at {args.speed:g} m/s: at least {min_fps(args.speed, fov, args.overlap):.3f} fps")
         return 0
-    cams, plane_z = layout_from_dict(_load_layout(args.layout), str(args.layout))
+    from fieldgraph.config import read_yaml
+
+    cams, plane_z = layout_from_dict(read_yaml(args.layout, "layout"), str(args.layout))
     rep = footprint_report(cams, plane_z)
     for n, a in zip(rep.names, rep.areas_m2, strict=True):
         print(f"{n:>12s}: footprint {a:8.2f} m²")
