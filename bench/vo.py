@@ -15,10 +15,12 @@ Sequences:
 Single core: ``OMP_NUM_THREADS`` & co. are set to 1 before numpy is imported, ``cv2.setNumThreads(1)``
 and the process is pinned to one CPU (``os.sched_setaffinity``). Every configuration is timed in
 the same run: ``before`` is the VO as it was before issue 4 (KLT stereo from zero disparity, no
-gain compensation, frame-to-frame KLT, no pre-smoothing: ``VoConfig(stereo_matcher="klt",
-stereo_gain_compensation=False, track_from="previous", presmooth_sigma_px=0.0)``), ``ours````
-the current defaults. The stage times are each step's ``VoStep.timings_ms``; a stage's median and
-p95 are over the frames where it ran (detect and stereo only run on keyframes).
+gain compensation, frame-to-frame KLT, no pre-smoothing, no photometric refinement:
+``VoConfig(stereo_matcher="klt", stereo_gain_compensation=False, track_from="previous",
+presmooth_sigma_px=0.0, photometric=False)``), ``ours`` the current defaults, ``ours, PnP only``
+the defaults without the photometric keyframe refinement (``photometric=False``). The stage times
+are each step's ``VoStep.timings_ms``; a stage's median and p95 are over the frames where it ran
+(detect, stereo and photo only run on keyframes).
 
     .venv/bin/python bench/vo.py [--no-render] [--json out/vo.json]
 """
@@ -52,11 +54,13 @@ from slam.vo import StereoVO, VoConfig  # noqa: E402
 
 Image = npt.NDArray[np.uint8]
 EUROC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc_v101_micro_stereo_imu"
-STAGES = ("check", "detect", "stereo", "track", "pnp", "total")
-_BEFORE = VoConfig(stereo_matcher="klt", stereo_gain_compensation=False, track_from="previous", presmooth_sigma_px=0.0)
+STAGES = ("check", "detect", "stereo", "track", "pnp", "photo", "total")
+_BEFORE = VoConfig(stereo_matcher="klt", stereo_gain_compensation=False, track_from="previous", presmooth_sigma_px=0.0,
+                   photometric=False)
 CONFIGS = {
     "before": _BEFORE,
     "ours": VoConfig(),
+    "ours, PnP only": VoConfig(photometric=False),
     "before, kf every frame": replace(_BEFORE, kf_min_inliers=10**6),
     "ours, kf every frame": replace(VoConfig(), kf_min_inliers=10**6),
 }

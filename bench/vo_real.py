@@ -47,7 +47,8 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 KITTI = DATA / "kitti_odometry_mono_snippets" / "KITTI_sequence_1"
 EUROC = DATA / "euroc_v101_micro_stereo_imu"
 #: The stereo matcher as it was before issue 4 (the baseline column).
-VO_BEFORE = VoConfig(stereo_matcher="klt", stereo_gain_compensation=False, track_from="previous", presmooth_sigma_px=0.0)
+VO_BEFORE = VoConfig(stereo_matcher="klt", stereo_gain_compensation=False, track_from="previous", presmooth_sigma_px=0.0,
+                     photometric=False)
 
 
 def _stats(x: list[float]) -> dict[str, float]:

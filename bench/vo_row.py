@@ -162,13 +162,20 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("/tmp/fieldgraph_vo_row"))
     ap.add_argument("--reuse", action="store_true", help="keep run folders already rendered under --out")
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--no-fixed-window", action="store_true",
-                    help="skip the comparison run with one KLT window for every motion (klt_window_contracting_px None)")
+    ap.add_argument("--no-blind", action="store_true", help="skip the run with the front camera blinded (its render)")
+    ap.add_argument("--no-compare", action="store_true",
+                    help="skip the comparison runs on the same images: PnP only (photometric False), and one KLT "
+                         "window for every motion (klt_window_contracting_px None)")
     args = ap.parse_args()
     clear = run_case(args.out, args.seed, blind_front=False, reuse=args.reuse)
-    blind = run_case(args.out, args.seed, blind_front=True, reuse=args.reuse)
-    fixed = None if args.no_fixed_window else run_case(args.out, args.seed, blind_front=False, reuse=True,
-                                                       config=VoConfig(klt_window_contracting_px=None))
+    blind = None if args.no_blind else run_case(args.out, args.seed, blind_front=True, reuse=args.reuse)
+    compare = {} if args.no_compare else {
+        "PnP only, no photometric refinement (photometric False)": run_case(
+            args.out, args.seed, blind_front=False, reuse=True, config=VoConfig(photometric=False)),
+        "PnP only and one KLT window for every motion (klt_window_contracting_px None)": run_case(
+            args.out, args.seed, blind_front=False, reuse=True,
+            config=VoConfig(photometric=False, klt_window_contracting_px=None)),
+    }  # fmt: skip
     print(f"Stereo VO on a rendered {ROW_M:.0f} m row, up and back, 640x480 at 10 Hz, seed {args.seed}")
     rendered = "reused" if clear["render_s"] != clear["render_s"] else f"{clear['render_s']:.0f} s"
     print(f"render {rendered}, VO {clear['vo_s']:.0f} s (2 cameras, 2 processes)\n")
@@ -180,12 +187,15 @@ def main() -> int:
     for p in ("up", "back", "both"):
         d = clear["dual"][p]
         print(f"{'dual (graph)':<22}{p:<7}{d['trans_pct']:>9.3f}{d['rot_deg_per_m']:>9.4f}{'<= 0.7 %':>22}")
-    for p in ("up", "back", "both"):
-        d = blind["dual"][p]
-        print(f"{'dual, front blinded':<22}{p:<7}{d['trans_pct']:>9.3f}{d['rot_deg_per_m']:>9.4f}")
-    deg = blind["dual"]["both"]["trans_pct"] / clear["dual"]["both"]["trans_pct"] - 1.0
-    print(f"\nfront camera blinded for {BLIND_FRACTION:.0%} of the row ({blind['cameras']['cam_front']['failed']} "
-          f"failed steps: {blind['cameras']['cam_front']['failures']}): dual drift {deg:+.1%} (target <= +20 %)")
+    deg = None
+    if blind is not None:
+        for p in ("up", "back", "both"):
+            d = blind["dual"][p]
+            print(f"{'dual, front blinded':<22}{p:<7}{d['trans_pct']:>9.3f}{d['rot_deg_per_m']:>9.4f}")
+        deg = blind["dual"]["both"]["trans_pct"] / clear["dual"]["both"]["trans_pct"] - 1.0
+        cam = blind["cameras"]["cam_front"]
+        print(f"\nfront camera blinded for {BLIND_FRACTION:.0%} of the row ({cam['failed']} failed steps: "
+              f"{cam['failures']}): dual drift {deg:+.1%} (target <= +20 %)")
     speeds = ", ".join(f"{k} {c['fps']:.1f} fps" for k, c in clear["cameras"].items())
     print(f"VO speed: {speeds}")
     print("\nper keyframe step against the truth (camera axes x right, y down, z forward; rotation deg, translation mm):")
@@ -197,18 +207,20 @@ def main() -> int:
             print(f"{cam:<11}{p:<6}{k['n']:>6}{k['step_m']:>7.2f}  {' '.join(f'{x:+.4f}' for x in k['rot_mean_deg']):<26}"
                   f"{' '.join(f'{x:.4f}' for x in k['rot_std_deg']):<24}{' '.join(f'{x:.1f}' for x in ratio):<26}"
                   f"{k['trans_mean_mm'][2]:>+12.2f}")
-    if fixed is not None:
-        print("\none KLT window for every motion (klt_window_contracting_px None), same images:")
-        for cam, c in fixed["cameras"].items():
+    for label, other in compare.items():
+        print(f"\n{label}, same images:")
+        for cam, c in other["cameras"].items():
             drift = [f"{p} {c[p]['trans_pct']:.3f} % {c[p]['rot_deg_per_m']:.4f} deg/m" for p in ("up", "back")]
-            print(f"  {cam:<11} " + "  ".join(drift))
-        print("  dual        " + "  ".join(f"{p} {fixed['dual'][p]['trans_pct']:.3f} %" for p in ("up", "back")))
-        for cam, c in fixed["cameras"].items():
+            print(f"  {cam:<11} " + "  ".join(drift) + f"  ({c['fps']:.0f} fps)")
+        dual = other["dual"]
+        drift = [f"{p} {dual[p]['trans_pct']:.3f} % {dual[p]['rot_deg_per_m']:.4f} deg/m" for p in ("up", "back")]
+        print("  dual        " + "  ".join(drift))
+        for cam, c in other["cameras"].items():
             k = c["keyframe_steps"]["up"]
-            print(f"  {cam:<11} up keyframe steps {k['n']}: rot mean {' '.join(f'{x:+.4f}' for x in k['rot_mean_deg'])} deg, "
-                  f"trans z mean {k['trans_mean_mm'][2]:+.2f} mm")
+            print(f"  {cam:<11} up keyframe steps {k['n']}: rot mean {' '.join(f'{x:+.4f}' for x in k['rot_mean_deg'])} "
+                  f"std {' '.join(f'{x:.4f}' for x in k['rot_std_deg'])} deg, trans z mean {k['trans_mean_mm'][2]:+.2f} mm")
     if args.json:
-        args.json.write_text(json.dumps({"clear": clear, "blind_front": blind, "degradation": deg, "fixed_window": fixed},
+        args.json.write_text(json.dumps({"clear": clear, "blind_front": blind, "degradation": deg, "compare": compare},
                                         indent=1))
     return 0
 

@@ -25,6 +25,13 @@ Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
    then searches the row by normalized cross-correlation over the whole disparity range for an
    integer disparity and refines it with KLT started there (``stereo_matcher='ncc'``); plain KLT
    from zero disparity (``'klt'``) lost half the features on EuRoC.
+4. *Photometric refinement* (``photometric``, on by default): when a keyframe is made, the motion
+   from the previous keyframe is refined by direct alignment (:mod:`slam.photometric`): the keyframe
+   nearer the scene (a few thousand pixels with dense-stereo depth) aligned into the other one's
+   image, started from PnP. Its rotation is kept, the translation re-fitted to PnP's inlier tracks,
+   and the step of this frame closes the refined keyframe motion. Corners in foliage are mostly leaf
+   edges, whose tracks are biased; thousands of pixels on smooth-depth texture are not, and the
+   rendered vineyard row's rotation drift fell from 0.017-0.020 to 0.008-0.013 deg/m (docs/vo.md).
 
 Frames are in the camera optical frame (x right, y down, z forward) of the rectified left camera.
 A step that cannot be measured has ``ok=False`` and a ``reason``; the tracker then restarts from the
@@ -46,6 +53,7 @@ from slam import se3
 from slam.camera import StereoCamera
 from slam.datasets.base import StereoSource
 from slam.errors import ConfigError
+from slam.photometric import PhotoConfig, Template, align, make_template
 from slam.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -139,6 +147,19 @@ class VoConfig:
     """New keyframe when the camera has moved this far from the keyframe (m)."""
     kf_max_rotation_deg: float = 10.0
     """New keyframe when the camera has turned this much from the keyframe (deg)."""
+    photometric: bool = True
+    """Refine each keyframe-to-keyframe motion by direct photometric alignment (:mod:`slam.photometric`):
+    the keyframe nearer the scene (dense stereo, a few thousand smooth-depth pixels) aligned into the
+    other keyframe's image, started from the PnP motion. The feature tracks' errors on foliage
+    (corners on leaf edges) left a rotation drift of 0.017-0.020 deg/m on the rendered vineyard row;
+    with the refinement 0.008-0.013 (docs/vo.md). Costs one dense stereo match and one alignment per
+    keyframe. False: PnP only."""
+    photo: PhotoConfig = field(default_factory=PhotoConfig)
+    """Template and alignment settings of the photometric refinement."""
+    photo_max_change_deg: float = 0.5
+    """The refinement is kept only if it turns the PnP motion by at most this much (deg)..."""
+    photo_max_change_m: float = 0.05
+    """... and moves it by at most this much (m); else the step keeps the PnP motion."""
     glare_level: int = 250
     """Image check: a pixel at or above this grey level counts as saturated (grey levels)."""
     glare_max_fraction: float = 0.5
@@ -163,6 +184,7 @@ class VoConfig:
             "min_disparity_px": self.min_disparity_px, "ransac_reproj_px": self.ransac_reproj_px,
             "ransac_iterations": self.ransac_iterations, "sigma_px": self.sigma_px,
             "kf_max_translation_m": self.kf_max_translation_m, "kf_max_rotation_deg": self.kf_max_rotation_deg,
+            "photo_max_change_deg": self.photo_max_change_deg, "photo_max_change_m": self.photo_max_change_m,
         }  # fmt: skip
         for name, value in positive.items():
             if not value > 0:
@@ -211,7 +233,7 @@ class VoStep:
     identity when ``ok`` is False. ``cov`` (6,6): covariance of a right perturbation
     ``T_prev_curr @ Exp(xi)``, ``xi = [rot (rad), trans (m)]`` (GTSAM Pose3 order, rotation first);
     None when ``ok`` is False. ``reason`` says why (see :data:`VoReason`). ``timings_ms`` per stage
-    (check, detect, stereo, track, pnp, total).
+    (check, detect, stereo, track, pnp, photo, total).
     """
 
     stamp: float
@@ -227,6 +249,8 @@ class VoStep:
     """Stereo points triangulated when this frame was made a keyframe (0 when it was not tried)."""
     window_px: int = 0
     """KLT window side the temporal track of this frame used (px; 0: nothing was tracked)."""
+    refined: bool = False
+    """The motion is the photometric refinement of the keyframe-to-keyframe step (``VoConfig.photometric``)."""
 
 
 @dataclass
@@ -237,6 +261,7 @@ class _Keyframe:
     n_initial: int
     image: Image | None = None  # the keyframe's left image
     pts_kf: npt.NDArray[np.float32] | None = None  # (N,2) the features' positions in it
+    template: Template | None = None  # dense-stereo pixels for the photometric refinement
 
 
 class StereoVO:
@@ -273,7 +298,7 @@ class StereoVO:
         if left.shape != right.shape or left.ndim != 2:
             raise ConfigError(f"StereoVO.process: need two equal-size grayscale images, got {left.shape} and {right.shape}")
         t0 = time.perf_counter()
-        times: dict[str, float] = {"check": 0.0, "detect": 0.0, "stereo": 0.0, "track": 0.0, "pnp": 0.0}
+        times: dict[str, float] = {"check": 0.0, "detect": 0.0, "stereo": 0.0, "track": 0.0, "pnp": 0.0, "photo": 0.0}
         raw_left = left  # the image check keeps its thresholds on the raw image
         if self.config.presmooth_sigma_px > 0:
             sg = self.config.presmooth_sigma_px
@@ -332,17 +357,26 @@ class StereoVO:
             return finish(VoStep(stamp, np.eye(4), False, "few_inliers", n_tracked, len(inliers), keyframe=made))
         points_kf, pts_curr = points_kf[inliers], pts_curr[inliers]
         cov = self._covariance(se3.transform_points(se3.inv(T_kf_curr), points_kf))
-        T_prev_curr = se3.inv(self._T_kf_prev) @ T_kf_curr
+        T_kf_prev = self._T_kf_prev
+        T_prev_curr = se3.inv(T_kf_prev) @ T_kf_curr
 
         # 3. Keep the inliers; start a new keyframe when the rules say so.
         kf.points_kf = points_kf
         kf.pts_kf = pts_kf2d[inliers] if pts_kf2d is not None else None
         self._pts_prev = pts_curr.astype(np.float32)
         self._T_kf_prev = T_kf_curr
-        made = False
+        made = refined = False
         if self._needs_keyframe(kf, T_kf_curr, len(inliers)):
             made = self._new_keyframe(left, right, self._pts_prev, times)
-        return finish(VoStep(stamp, T_prev_curr, True, "ok", n_tracked, len(inliers), cov, made))
+            if made:
+                ts = time.perf_counter()
+                T_ref = self._refine_keyframe_step(kf, left, T_kf_curr, points_kf, pts_curr)
+                times["photo"] += (time.perf_counter() - ts) * 1e3
+                if T_ref is not None:
+                    T_prev_curr, refined = se3.inv(T_kf_prev) @ T_ref, True
+        step = VoStep(stamp, T_prev_curr, True, "ok", n_tracked, len(inliers), cov, made)
+        step.refined = refined
+        return finish(step)
 
     def check_image(self, img: Image) -> VoReason | None:
         """``'glare'``, ``'no_texture'`` or None (usable) for a grayscale image (H,W uint8).
@@ -516,7 +550,66 @@ class StereoVO:
             return False
         self._kf = _Keyframe(points[good], int(good.sum()), left, pts[good])
         self._pts_prev = pts[good]
+        if self.config.photometric:
+            ts = time.perf_counter()
+            self._kf.template = make_template(left, right, self.K, self.camera.baseline_m, self.config.photo)
+            times["photo"] += (time.perf_counter() - ts) * 1e3
         return True
+
+    def _refine_keyframe_step(
+        self, old: _Keyframe, left: Image, T_kf_curr: NDArrayF, points_kf: NDArrayF, pts: npt.NDArray[np.float32]
+    ) -> NDArrayF | None:
+        """The motion from keyframe ``old`` to the new one (this frame), refined photometrically; None: keep PnP's.
+
+        The template is the keyframe nearer the scene: the new one when the camera moved forwards
+        along its optical axis (aligned into ``old``'s image), else ``old`` (aligned into ``left``).
+        The alignment's rotation is kept and the translation re-fitted to PnP's inliers
+        (``points_kf`` (N,3) in ``old``, seen at ``pts`` (N,2) here). The result is dropped when the
+        alignment fails or moves the PnP motion by more than ``photo_max_change_deg`` / ``_m``."""
+        c, new = self.config, self._kf
+        if not c.photometric or new is None or old.template is None or new.template is None or old.image is None:
+            return None
+        if T_kf_curr[2, 3] >= 0.0:
+            res = align(new.template, old.image, self.K, T_kf_curr, c.photo)
+            T = None if res is None else res.T_target_template
+        else:
+            res = align(old.template, left, self.K, se3.inv(T_kf_curr), c.photo)
+            T = None if res is None else se3.inv(res.T_target_template)
+        if T is None or res is None or not res.cost_after <= res.cost_before:
+            log.debug("photometric refinement failed (%s); keeping the PnP motion", "no result" if res is None else "cost rose")
+            return None
+        # Keep the alignment's rotation; fit the translation to PnP's inlier tracks again. The
+        # translation drift stays that of the tracks (0.2-0.4 %; from the alignment's own: 0.3-0.4 %).
+        T = self._translation_given_rotation(points_kf, pts, T)
+        D = se3.inv(T_kf_curr) @ T
+        turn, move = float(np.degrees(se3.rot_angle(D[:3, :3]))), float(np.linalg.norm(D[:3, 3]))
+        if turn > c.photo_max_change_deg or move > c.photo_max_change_m:
+            log.debug("photometric refinement moved PnP's motion by %.3f deg / %.3f m; keeping PnP's", turn, move)
+            return None
+        return T
+
+    def _translation_given_rotation(self, points_kf: NDArrayF, pts: npt.NDArray[np.float32], T_kf_curr: NDArrayF) -> NDArrayF:
+        """``T_kf_curr`` with its rotation kept and its translation re-fitted to the tracks: ``points_kf``
+        (N,3) seen at ``pts`` (N,2); Gauss-Newton on the reprojection error, Huber at 1 px."""
+        T_ck = se3.inv(T_kf_curr)
+        R, t = T_ck[:3, :3], T_ck[:3, 3].copy()
+        RX = points_kf @ R.T
+        uv = pts.astype(np.float64)
+        for _ in range(5):
+            p = RX + t
+            z = p[:, 2]
+            r = np.column_stack([self._fx * p[:, 0] / z + self._cx, self._fy * p[:, 1] / z + self._cy]) - uv
+            J = np.zeros((len(p), 2, 3))
+            J[:, 0, 0] = self._fx / z
+            J[:, 0, 2] = -self._fx * p[:, 0] / z**2
+            J[:, 1, 1] = self._fy / z
+            J[:, 1, 2] = -self._fy * p[:, 1] / z**2
+            Jf = J.reshape(-1, 3)
+            rf = r.reshape(-1)
+            a = np.abs(rf)
+            w = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
+            t -= np.linalg.solve(Jf.T @ (Jf * w[:, None]) + 1e-9 * np.eye(3), Jf.T @ (rf * w))
+        return se3.inv(se3.make_T(R, t))
 
     def _pnp(self, points_kf: NDArrayF, pts: npt.NDArray[np.float32]) -> tuple[NDArrayF | None, npt.NDArray[np.intp]]:
         """``T_kf_curr`` from 3D keyframe points (N,3) seen at ``pts`` (N,2), and the inlier indices."""

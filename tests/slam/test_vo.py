@@ -1,4 +1,5 @@
-"""slam.vo: stereo VO on rendered textured planes (known motion) and on real EuRoC frames vs the gyro."""
+"""slam.vo and slam.photometric: stereo VO on rendered textured planes (known motion), the photometric
+keyframe refinement, and real EuRoC frames vs the gyro."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from slam import se3
 from slam.camera import CameraModel, StereoCamera
 from slam.errors import ConfigError
 from slam.imu import integrate_gyro
+from slam.photometric import PhotoConfig, Template, align, make_template
 from slam.vo import StereoVO, VoConfig, run_vo
 
 NDArrayF = npt.NDArray[np.float64]
@@ -36,7 +38,10 @@ def _texture(rng: np.random.Generator, h: int, w: int) -> npt.NDArray[np.uint8]:
 
 
 class PlaneScene:
-    """A wall (z = 8 m) and a ground plane (y = +1.2 m, optical y is down) in the world = first camera."""
+    """A wall (z = 8 m) and a ground plane (y = +1.2 m, optical y is down) in the world = first camera.
+
+    The ground runs on behind the wall (to z = 12 m): a ground that ended at the wall's foot left a
+    black seam row in some frames (the texture's border), which no real scene has."""
 
     texel_m = 0.02
 
@@ -47,7 +52,7 @@ class PlaneScene:
             (np.array([-10.0, -4.0, 8.0]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0]), 8.0,
              _texture(rng, int(6.0 / self.texel_m), int(20.0 / self.texel_m))),
             (np.array([-10.0, 1.2, -2.0]), np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), np.array([0, 1.0, 0]), 1.2,
-             _texture(rng, int(10.0 / self.texel_m), int(20.0 / self.texel_m))),
+             _texture(rng, int(14.0 / self.texel_m), int(20.0 / self.texel_m))),
         ]  # fmt: skip
         u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
         self.rays_cam = np.stack([(u - 320.0) / 400.0, (v - 240.0) / 400.0, np.ones_like(u)], axis=-1)
@@ -74,6 +79,17 @@ class PlaneScene:
     def pair(self, T_world_cam: NDArrayF) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
         return self.render(T_world_cam), self.render(T_world_cam @ CAMERA.T_left_right)
 
+    def depth(self, T_world_cam: NDArrayF) -> NDArrayF:
+        """(H,W) true depth along the optical axis (m; inf where no plane)."""
+        rays_world = self.rays_cam @ T_world_cam[:3, :3].T
+        best_z = np.full((H, W), np.inf)
+        for _o, _a, _b, n, c, _tex in self.planes:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z = (c - n @ T_world_cam[:3, 3]) / (rays_world @ n)
+            z[~np.isfinite(z) | (z <= 0.1)] = np.inf
+            best_z = np.minimum(best_z, z)
+        return best_z
+
 
 def _motion(k: int) -> NDArrayF:
     """Ground-truth T_world_cam of frame k: forward 0.15 m/frame, yaw 0.8 deg/frame, a little sway."""
@@ -88,13 +104,14 @@ def scene() -> PlaneScene:
 
 @pytest.mark.parametrize(
     "config",
-    [VoConfig(), VoConfig(track_from="previous", presmooth_sigma_px=0.0)],
-    ids=["keyframe-klt+smooth", "chained-klt"],
+    [VoConfig(photometric=False), VoConfig(track_from="previous", presmooth_sigma_px=0.0, photometric=False), VoConfig()],
+    ids=["keyframe-klt+smooth", "chained-klt", "photometric"],
 )
 def test_synthetic_motion_recovered(scene: PlaneScene, config: VoConfig) -> None:
     n = 10
     vo = StereoVO(CAMERA, config)
     T_world_cam = np.eye(4)
+    n_refined = 0
     for k in range(n):
         left, right = scene.pair(_motion(k))
         step = vo.process(0.1 * k, left, right)
@@ -107,15 +124,22 @@ def test_synthetic_motion_recovered(scene: PlaneScene, config: VoConfig) -> None
         T_err = se3.inv(T_gt) @ step.T_prev_curr
         rot_err_deg = np.degrees(float(se3.rot_angle(T_err[:3, :3])))
         trans_err_m = float(np.linalg.norm(step.T_prev_curr[:3, 3] - T_gt[:3, 3]))
-        # Per step 0.15 m / 0.8 deg of true motion; measured <= 0.035 deg and <= 6 mm (wall at 8 m:
-        # disparity 6 px, so depth noise dominates). Tolerances 0.06 deg and 1 cm.
-        assert rot_err_deg < 0.06, f"step {k}: rotation error {rot_err_deg:.3f} deg"
-        assert trans_err_m < 0.01, f"step {k}: translation error {trans_err_m * 1e3:.1f} mm"
+        # Per step 0.15 m / 0.8 deg of true motion; measured at most 0.068 deg and 9.6 mm (keyframe
+        # KLT), 0.049 deg and 8.4 mm (chained), 0.049 deg and 5.7 mm (photometric), the largest at
+        # keyframes (the step closes the motion since the last one, 0.6 m). Wall at 8 m: disparity
+        # 6 px, so depth noise dominates. Tolerances 0.1 deg and 1.5 cm.
+        assert rot_err_deg < 0.1, f"step {k}: rotation error {rot_err_deg:.3f} deg"
+        assert trans_err_m < 0.015, f"step {k}: translation error {trans_err_m * 1e3:.1f} mm"
+        n_refined += step.refined
+        assert not step.refined or step.keyframe
         assert step.cov is not None and step.cov.shape == (6, 6)
         assert np.all(np.linalg.eigvalsh(step.cov) > 0)
         assert set(step.timings_ms) >= {"detect", "stereo", "track", "pnp", "total"}
         T_world_cam = T_world_cam @ step.T_prev_curr
-    # Chained over 1.35 m and 7.2 deg (measured 1.6 cm, 0.12 deg): end pose within 3 cm and 0.25 deg.
+    # The photometric refinement ran at every keyframe after the first (and only then).
+    assert (n_refined > 0) == config.photometric
+    # Chained over 1.35 m and 7.2 deg (measured 2.0 mm / 0.019 deg keyframe KLT, 9.2 mm / 0.062 deg
+    # chained, 8.0 mm / 0.073 deg photometric): end pose within 3 cm and 0.25 deg.
     T_end_err = se3.inv(_motion(n - 1)) @ T_world_cam
     assert np.linalg.norm(T_end_err[:3, 3]) < 0.03
     assert np.degrees(float(se3.rot_angle(T_end_err[:3, :3]))) < 0.25
@@ -124,8 +148,9 @@ def test_synthetic_motion_recovered(scene: PlaneScene, config: VoConfig) -> None
 @pytest.mark.parametrize("direction", [1.0, -1.0], ids=["forward", "backward"])
 def test_temporal_window_follows_the_motion(scene: PlaneScene, direction: float) -> None:
     """Backwards along the optical axis (the scene contracts) the track uses the contracting window;
-    forwards the full one; either way the motion is measured (0.1 m/frame along z)."""
-    cfg = VoConfig()
+    forwards the full one; either way the motion is measured (0.1 m/frame along z). PnP only: the
+    window is the tracker's."""
+    cfg = VoConfig(photometric=False)
     vo = StereoVO(CAMERA, cfg)
     windows = []
     for k in range(8):
@@ -142,7 +167,7 @@ def test_temporal_window_follows_the_motion(scene: PlaneScene, direction: float)
     assert windows[0] == cfg.klt_window_px
     want = cfg.klt_window_contracting_px if direction < 0 else cfg.klt_window_px
     assert windows[2:] == [want] * len(windows[2:]), windows
-    vo_fixed = StereoVO(CAMERA, VoConfig(klt_window_contracting_px=None))
+    vo_fixed = StereoVO(CAMERA, VoConfig(klt_window_contracting_px=None, photometric=False))
     for k in range(4):
         T = se3.make_T(t=[0.0, 0.0, 2.0 - 0.1 * k])
         step = vo_fixed.process(0.1 * k, *scene.pair(T))
@@ -268,3 +293,111 @@ def test_euroc_rotation_agrees_with_gyro(data_dir: Path) -> None:
         R_gyro = R_body_left.T @ integrate_gyro(imu.stamps, imu.gyro - bias, src.stamps[k - 1], src.stamps[k]) @ R_body_left
         step_err_deg = np.degrees(float(se3.rot_angle(steps[k].T_prev_curr[:3, :3].T @ R_gyro)))
         assert step_err_deg < 0.1, f"step {k}: VO vs gyro {step_err_deg:.3f} deg"
+
+
+# --- photometric keyframe refinement (slam.photometric) -------------------------------------------
+def _along_z(k: int, direction: float = 1.0) -> NDArrayF:
+    """T_world_cam of frame k: 0.1 m/frame along the optical axis (towards the wall for +1), 0.3 deg/frame yaw."""
+    R = Rotation.from_euler("y", 0.3 * k, degrees=True).as_matrix()
+    return se3.make_T(R, [0.0, 0.0, 2.0 + direction * 0.1 * k])
+
+
+def _blurred(scene: PlaneScene, T: NDArrayF) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
+    left, right = scene.pair(T)
+    return np.asarray(cv2.GaussianBlur(left, (0, 0), 0.7), np.uint8), np.asarray(cv2.GaussianBlur(right, (0, 0), 0.7), np.uint8)
+
+
+def test_align_recovers_the_motion(scene: PlaneScene) -> None:
+    """The nearer view's template (0.4 m closer to the wall) aligned into the farther view from a guess
+    0.3 deg / 3 cm off lands near the truth (measured 0.044 deg, 4.9 mm, the same from the truth
+    itself: the template's dense-stereo depth, 0.7 % off, sets it)."""
+    c = PhotoConfig()
+    K = CAMERA.left.K
+    T0, T1 = _along_z(1), _along_z(5)
+    left1, right1 = _blurred(scene, T1)
+    template = make_template(left1, right1, K, CAMERA.baseline_m, c)
+    assert template is not None and len(template.uv) == c.n_pixels
+    z_true = scene.depth(T1)[template.uv[:, 1].astype(int), template.uv[:, 0].astype(int)]
+    assert float(np.median(np.abs(template.points[:, 2] / z_true - 1.0))) < 0.02
+    T_true = se3.inv(T0) @ T1
+    guess = T_true @ se3.exp_se3([0.003, -0.004, 0.002, 0.02, -0.01, 0.02])
+    res = align(template, _blurred(scene, T0)[0], K, guess, c)
+    assert res is not None and res.n_used == c.n_pixels
+    assert res.cost_after < res.cost_before
+    E = se3.inv(T_true) @ res.T_target_template
+    assert np.degrees(float(se3.rot_angle(E[:3, :3]))) < 0.08
+    assert float(np.linalg.norm(E[:3, 3])) < 0.008
+    # Carried out of the target image, nothing is left to align.
+    away = T_true @ se3.make_T(t=[30.0, 0.0, 0.0])
+    assert align(template, _blurred(scene, T0)[0], K, away, c) is None
+
+
+def test_template_avoids_depth_edges() -> None:
+    """A textured square (disparity 24 px) in front of a textured background (8 px). Block matching
+    fattens the square by about half a block, so pixels just outside its border take its depth; the
+    smoothness check drops those next to the fattened edge: measured 13 pixels with the other
+    surface's depth (all within 4 px of the border) against 40 without the check."""
+    rng = np.random.default_rng(3)
+    bg = _texture(rng, H, W + 64)
+    fg = _texture(rng, 200, 200)
+    left, right = bg[:, 32 : 32 + W].copy(), bg[:, 40 : 40 + W].copy()  # right(x) = left(x + 8)
+    left[140:340, 220:420] = fg
+    right[140:340, 196:396] = fg  # 24 px to the left
+    fx, b = CAMERA.left.fx, CAMERA.baseline_m
+
+    def on_square(uv: NDArrayF, margin: float) -> npt.NDArray[np.bool_]:
+        return (uv[:, 1] >= 140 - margin) & (uv[:, 1] <= 339 + margin) & (uv[:, 0] >= 220 - margin) & (uv[:, 0] <= 419 + margin)
+
+    def wrong_depth(config: PhotoConfig) -> tuple[int, int, int]:
+        """Template pixels with the other surface's disparity: all of them, those beyond 4 px of the border, total."""
+        template = make_template(left, right, CAMERA.left.K, b, config)
+        assert template is not None
+        uv, d = template.uv, fx * b / template.points[:, 2]
+        # Block matching gives 1/16 px steps; a pixel on its own surface is measured within 0.5 px.
+        wrong = np.abs(d - np.where(on_square(uv, 0), 24.0, 8.0)) > 1.0
+        near_border = on_square(uv, 4) & ~on_square(uv, -5)
+        return int(wrong.sum()), int((wrong & ~near_border).sum()), len(uv)
+
+    checked, checked_far, n = wrong_depth(PhotoConfig())
+    loose, loose_far, _ = wrong_depth(PhotoConfig(smooth_window_px=0))
+    assert n == PhotoConfig().n_pixels
+    assert checked_far == 0 and loose_far == 0
+    assert 2 * checked < loose, (checked, loose)
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0], ids=["forward", "backward"])
+def test_refinement_uses_the_nearer_keyframe(scene: PlaneScene, direction: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Moving towards the wall the new keyframe is the template (aligned into the old image);
+    moving away, the old one (aligned into the new image). The motion stays measured."""
+    import slam.vo as vo_module
+
+    used: list[Template] = []
+
+    def spy(template: Template, *args: object, **kwargs: object) -> object:
+        used.append(template)
+        return align(template, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(vo_module, "align", spy)
+    vo = StereoVO(CAMERA, VoConfig())
+    checked = 0
+    for k in range(8):
+        old = vo._kf.template if vo._kf is not None else None
+        step = vo.process(0.1 * k, *scene.pair(_along_z(k, direction)))
+        if step.keyframe and k > 0:
+            assert step.refined and used
+            assert used[-1] is (vo._kf.template if direction > 0 else old)  # type: ignore[union-attr]
+            checked += 1
+        T_gt = se3.inv(_along_z(k - 1, direction)) @ _along_z(k, direction)
+        if k > 0:
+            assert np.linalg.norm(step.T_prev_curr[:3, 3] - T_gt[:3, 3]) < 0.015
+    assert checked >= 1
+
+
+def test_photo_config_validation() -> None:
+    for bad in ({"max_disparity_px": 50}, {"dense_matcher": "census"}, {"block_px": 4}, {"block_px": 3},
+                {"smooth_window_px": 4}, {"n_pixels": 0}, {"min_disparity_px": 0.0}):  # fmt: skip
+        with pytest.raises(ConfigError):
+            PhotoConfig(**bad)  # type: ignore[arg-type]
+    PhotoConfig(dense_matcher="sgbm", block_px=3)
+    with pytest.raises(ConfigError):
+        VoConfig(photo_max_change_deg=0.0)

@@ -1,0 +1,270 @@
+"""Direct (photometric) alignment of a stereo keyframe to another image: :func:`make_template`, :func:`align`.
+
+The keyframe-to-keyframe refinement of :mod:`slam.vo`. A *template* is a keyframe's (blurred) left
+image with a few thousand high-gradient pixels whose depth comes from dense stereo (OpenCV's
+block matcher by default) and whose disparity is smooth around them (no depth edge inside the window:
+foliage against the far background is most of a vineyard image, and a pixel on such an edge mixes
+two surfaces that move differently). :func:`align` finds the pose that carries the template's
+pixels onto the same grey levels in a target image: Gauss-Newton on the Huber-weighted photometric
+error over an image pyramid, coarse to fine, with a brightness offset.
+
+Used in one direction only: the template is the keyframe that is *nearer* the scene (the later one
+for a camera that moved forwards along its optical axis, the earlier one for one that moved
+backwards), so the template's pixels land on a contracting copy of themselves. Measured on the
+rendered vineyard row (docs/vo.md), aligning the other way round (template expanding into the
+target) gave a pitch bias of ~0.01-0.02 deg per step.
+
+Frames: camera optical frames (x right, y down, z forward); ``T_target_template`` maps template
+points into the target camera (``p_target = T @ p_template``). Pixel centres are at integer
+coordinates (``u = fx * x / z + cx``), as in :mod:`slam.camera`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from slam import se3
+from slam.errors import ConfigError
+
+NDArrayF = npt.NDArray[np.float64]
+Image = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class PhotoConfig:
+    """Settings of the template (dense stereo, pixel selection) and of the alignment."""
+
+    n_pixels: int = 3000
+    """Template pixels kept, the strongest gradients first (count)."""
+    cell_px: int = 8
+    """Pixels are picked per cell of this side (px), at most ``per_cell`` each, so they spread over the image."""
+    per_cell: int = 3
+    """Most pixels picked in one cell (count)."""
+    min_gradient: float = 4.0
+    """Smallest gradient magnitude of a template pixel (grey levels per px, Sobel / 8)."""
+    smooth_window_px: int = 5
+    """Side of the window in which the disparity must be smooth around a template pixel (px, odd; 0: no check)."""
+    smooth_max_range_px: float = 0.5
+    """Disparity range allowed in that window: this many px, or ``smooth_max_range_rel`` of the disparity if larger."""
+    smooth_max_range_rel: float = 0.05
+    """Disparity range allowed in that window, as a fraction of the pixel's disparity."""
+    min_disparity_px: float = 0.25
+    """Smallest disparity of a template pixel (px): the farthest depth is fx * b / this. Far pixels
+    pin the rotation (translation hardly moves them)."""
+    max_disparity_px: int = 96
+    """Dense stereo search range (px, a multiple of 16): points nearer than fx * b / this are not used."""
+    block_px: int = 7
+    """Dense stereo block size (px, odd; at least 5 for ``'bm'``)."""
+    dense_matcher: Literal["bm", "sgbm"] = "bm"
+    """Dense stereo: OpenCV's block matcher (~22 ms at 640x480, one core) or its semi-global matcher
+    (3-way, ~42 ms); on the rendered row the block matcher drifted as little (docs/vo.md)."""
+    levels: int = 3
+    """Pyramid levels of the alignment, the full image included (count)."""
+    iterations: int = 15
+    """Most Gauss-Newton iterations per level (count)."""
+    huber: float = 6.0
+    """Huber threshold of the photometric residual (grey levels)."""
+    min_pixels: int = 200
+    """Fewer template pixels than this inside the target image: no alignment (count)."""
+    min_step: float = 1e-6
+    """A level ends when no pose component of a Gauss-Newton step exceeds this (rad or m)."""
+
+    def __post_init__(self) -> None:
+        positive = {"n_pixels": self.n_pixels, "cell_px": self.cell_px, "per_cell": self.per_cell,
+                    "max_disparity_px": self.max_disparity_px, "levels": self.levels,
+                    "iterations": self.iterations, "huber": self.huber, "min_pixels": self.min_pixels}  # fmt: skip
+        for name, value in positive.items():
+            if not value > 0:
+                raise ConfigError(f"PhotoConfig.{name}: must be > 0, got {value}")
+        if self.max_disparity_px % 16:
+            raise ConfigError(f"PhotoConfig.max_disparity_px: must be a multiple of 16, got {self.max_disparity_px}")
+        if self.dense_matcher not in ("bm", "sgbm"):
+            raise ConfigError(f"PhotoConfig.dense_matcher: must be bm|sgbm, got {self.dense_matcher!r}")
+        if self.block_px % 2 == 0 or self.block_px < (5 if self.dense_matcher == "bm" else 1):
+            raise ConfigError(f"PhotoConfig.block_px: need an odd block (>= 5 for bm), got {self.block_px}")
+        if not self.min_disparity_px > 0:
+            raise ConfigError(f"PhotoConfig.min_disparity_px: must be > 0, got {self.min_disparity_px}")
+        if self.smooth_window_px < 0 or (self.smooth_window_px and self.smooth_window_px % 2 == 0):
+            raise ConfigError(f"PhotoConfig.smooth_window_px: need 0 or an odd window, got {self.smooth_window_px}")
+        if self.min_gradient < 0 or self.smooth_max_range_px < 0 or self.smooth_max_range_rel < 0:
+            raise ConfigError("PhotoConfig: min_gradient and smooth_max_range_* must be >= 0")
+
+
+@dataclass
+class Template:
+    """A keyframe ready to be aligned: its image and its pixels with 3D points."""
+
+    image: npt.NDArray[np.float32]
+    """(H,W) grey levels of the (blurred) left image."""
+    uv: NDArrayF
+    """(N,2) pixel positions in it."""
+    points: NDArrayF
+    """(N,3) the pixels' 3D points in the keyframe camera (m)."""
+
+
+@dataclass
+class AlignResult:
+    """What :func:`align` found: the pose, how many pixels it used, and the mean Huber photometric cost
+    (full-size image, brightness offset by the residuals' median) at the guess and at the result."""
+
+    T_target_template: NDArrayF
+    n_used: int
+    cost_before: float
+    cost_after: float
+
+
+def dense_disparity(left: Image, right: Image, config: PhotoConfig) -> npt.NDArray[np.float32]:
+    """(H,W) disparity of the left image by OpenCV's block or semi-global matcher (px; <= 0 where none)."""
+    b = config.block_px
+    if config.dense_matcher == "bm":
+        bm = cv2.StereoBM.create(numDisparities=config.max_disparity_px, blockSize=b)
+        bm.setUniquenessRatio(10)
+        bm.setTextureThreshold(10)
+        bm.setSpeckleWindowSize(50)
+        bm.setSpeckleRange(2)
+        bm.setDisp12MaxDiff(1)
+        return np.asarray(bm.compute(left, right), np.float32) / np.float32(16.0)
+    sgbm = cv2.StereoSGBM.create(
+        minDisparity=0, numDisparities=config.max_disparity_px, blockSize=b, P1=8 * b * b, P2=32 * b * b,
+        disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=50, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )  # fmt: skip
+    return np.asarray(sgbm.compute(left, right), np.float32) / np.float32(16.0)
+
+
+def make_template(left: Image, right: Image, K: NDArrayF, baseline_m: float, config: PhotoConfig) -> Template | None:
+    """The template of a rectified pair (H,W uint8 each, already blurred as the tracker sees them).
+
+    Pixels: gradient at least ``min_gradient``, a disparity of at least ``min_disparity_px`` that is smooth over
+    ``smooth_window_px``, at most ``per_cell`` per cell, the ``n_pixels`` strongest. None when fewer
+    than ``min_pixels`` qualify."""
+    c = config
+    disp = dense_disparity(left, right, c)
+    h, w = left.shape
+    valid = disp >= c.min_disparity_px
+    border = max(8, c.block_px)
+    valid[:border], valid[-border:], valid[:, :border], valid[:, -border:] = False, False, False, False
+    if c.smooth_window_px:
+        kernel = np.ones((c.smooth_window_px, c.smooth_window_px), np.uint8)
+        hi = cv2.dilate(np.where(valid, disp, 0.0).astype(np.float32), kernel)
+        lo = cv2.erode(np.where(valid, disp, 1e6).astype(np.float32), kernel)
+        valid &= (hi - lo) < np.maximum(c.smooth_max_range_px, c.smooth_max_range_rel * disp)
+    img = left.astype(np.float32)
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3) / np.float32(8.0)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3) / np.float32(8.0)
+    score = np.where(valid, np.hypot(gx, gy), np.float32(0.0))
+    s = c.cell_px
+    hc, wc = h // s, w // s
+    cells = score[: hc * s, : wc * s].reshape(hc, s, wc, s).transpose(0, 2, 1, 3).reshape(hc, wc, s * s)
+    k = min(c.per_cell, s * s)
+    best = np.argpartition(-cells, k - 1, axis=2)[:, :, :k]
+    iy, ix = np.mgrid[0:hc, 0:wc]
+    ys = (iy[:, :, None] * s + best // s).reshape(-1)
+    xs = (ix[:, :, None] * s + best % s).reshape(-1)
+    g = score[ys, xs]
+    keep = g >= max(c.min_gradient, 1e-6)
+    ys, xs, g = ys[keep], xs[keep], g[keep]
+    order = np.argsort(-g, kind="stable")[: c.n_pixels]
+    ys, xs = ys[order], xs[order]
+    if len(xs) < c.min_pixels:
+        return None
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    z = fx * baseline_m / disp[ys, xs].astype(np.float64)
+    uv = np.column_stack([xs, ys]).astype(np.float64)
+    points = np.column_stack([(uv[:, 0] - cx) * z / fx, (uv[:, 1] - cy) * z / fy, z])
+    return Template(img, uv, points)
+
+
+def _pyramid(img: npt.NDArray[np.float32], levels: int) -> list[npt.NDArray[np.float32]]:
+    out = [img]
+    for _ in range(levels - 1):
+        out.append(np.asarray(cv2.pyrDown(out[-1]), np.float32))
+    return out
+
+
+def _sample(img: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF) -> NDArrayF:
+    """Bilinear grey levels of ``img`` at (u, v) (N,) each."""
+    mu = u.astype(np.float32).reshape(-1, 1)
+    mv = v.astype(np.float32).reshape(-1, 1)
+    return np.asarray(cv2.remap(img, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), np.float64).reshape(-1)
+
+
+def align(
+    template: Template, target: Image | npt.NDArray[np.float32], K: NDArrayF, T_guess: NDArrayF, config: PhotoConfig
+) -> AlignResult | None:
+    """``T_target_template`` (4,4) that best carries ``template``'s pixels onto ``target`` (H,W).
+
+    Forward-additive Gauss-Newton on ``target(project(T p_i)) - template(u_i) - b`` (``b``: a
+    brightness offset), Huber weights, a left perturbation ``Exp(xi) @ T`` (xi rotation first),
+    from the top pyramid level down. Pixels that leave the image or fall behind the camera are
+    dropped at each iteration. None when fewer than ``min_pixels`` land in the target.
+
+    Matching the pixels in the target's right image as well (twice the residuals) drifted more on
+    the rendered row (0.014-0.021 against 0.008-0.013 deg/m), as did dense stereo on half-size
+    images (0.022-0.045): docs/vo.md."""
+    c = config
+    pyr_t = _pyramid(template.image, c.levels)
+    pyr_c = _pyramid(np.asarray(target, np.float32), c.levels)
+    T = np.array(T_guess, dtype=np.float64)
+    bias = 0.0
+    X = template.points
+    cost_before = _cost(template, pyr_c[0], K, T, c)
+    n_used = 0
+    for level in range(c.levels - 1, -1, -1):
+        s = 0.5**level
+        img_c = pyr_c[level]
+        fx, fy, cx, cy = K[0, 0] * s, K[1, 1] * s, K[0, 2] * s, K[1, 2] * s
+        ref = _sample(pyr_t[level], template.uv[:, 0] * s, template.uv[:, 1] * s)
+        gx_img = np.asarray(cv2.Sobel(img_c, cv2.CV_32F, 1, 0, ksize=3), np.float32) / np.float32(8.0)
+        gy_img = np.asarray(cv2.Sobel(img_c, cv2.CV_32F, 0, 1, ksize=3), np.float32) / np.float32(8.0)
+        h, w = img_c.shape
+        for _ in range(c.iterations):
+            p = X @ T[:3, :3].T + T[:3, 3]
+            z = p[:, 2]
+            zs = np.where(z > 1e-3, z, 1.0)
+            u = fx * p[:, 0] / zs + cx
+            v = fy * p[:, 1] / zs + cy
+            inside = (z > 1e-3) & (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
+            n_used = int(inside.sum())
+            if n_used < c.min_pixels:
+                return None
+            pi, ui, vi, zi = p[inside], u[inside], v[inside], zs[inside]
+            r = _sample(img_c, ui, vi) - ref[inside] - bias
+            ar = np.abs(r)
+            wts = np.where(ar <= c.huber, 1.0, c.huber / np.maximum(ar, 1e-12))
+            gx, gy = _sample(gx_img, ui, vi), _sample(gy_img, ui, vi)
+            # d(grey)/d(point in the target camera), then the point's motion under Exp(xi): dp = w x p + dv.
+            dI_dp = np.column_stack([gx * fx / zi, gy * fy / zi, -(gx * fx * pi[:, 0] + gy * fy * pi[:, 1]) / zi**2])
+            J = np.column_stack([np.cross(pi, dI_dp), dI_dp, -np.ones(n_used)])
+            Jw = J * wts[:, None]
+            step = -np.linalg.solve(J.T @ Jw + 1e-6 * np.eye(7), Jw.T @ r)
+            T = se3.exp_se3(step[:6]) @ T
+            bias += float(step[6])
+            if float(np.abs(step[:6]).max()) < c.min_step:
+                break
+    return AlignResult(T, n_used, cost_before, _cost(template, pyr_c[0], K, T, c))
+
+
+def _huber_mean(r: NDArrayF, k: float) -> float:
+    a = np.abs(r)
+    return float(np.mean(np.where(a <= k, 0.5 * r * r, k * (a - 0.5 * k))))
+
+
+def _cost(template: Template, target: npt.NDArray[np.float32], K: NDArrayF, T: NDArrayF, config: PhotoConfig) -> float:
+    """Mean Huber photometric cost of ``template`` carried into ``target`` (full size) by ``T``, the
+    brightness offset fitted (the residuals' median); inf when fewer than ``min_pixels`` land."""
+    p = template.points @ T[:3, :3].T + T[:3, 3]
+    z = p[:, 2]
+    zs = np.where(z > 1e-3, z, 1.0)
+    u = K[0, 0] * p[:, 0] / zs + K[0, 2]
+    v = K[1, 1] * p[:, 1] / zs + K[1, 2]
+    h, w = target.shape
+    inside = (z > 1e-3) & (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
+    if int(inside.sum()) < config.min_pixels:
+        return float("inf")
+    r = _sample(target, u[inside], v[inside]) - _sample(template.image, template.uv[inside, 0], template.uv[inside, 1])
+    return _huber_mean(r - float(np.median(r)), config.huber)
