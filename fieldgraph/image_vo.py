@@ -92,7 +92,9 @@ class CameraVo:
             "failed_intervals": [{"start": a, "end": b, "reason": r} for a, b, r in self.failed_intervals()],
             "median_inliers": float(np.median(self.n_inliers[1:][good])) if good.any() else 0.0,
             "median_ms": tm,
-            "fps": float(1e3 / tm["total"]) if tm.get("total") else float("nan"),
+            # Frames over the time they took: keyframes cost several times a tracked frame, which a
+            # median frame time would hide.
+            "fps": float(1e3 / np.mean(self.timings_ms["total"])) if self.timings_ms.get("total") else float("nan"),
             "unpaired_left_images": self.unpaired,
         }
 

@@ -186,6 +186,21 @@ def _pyramid(img: npt.NDArray[np.float32], levels: int) -> list[npt.NDArray[np.f
     return out
 
 
+def _project(
+    points: NDArrayF, T: NDArrayF, fx: float, fy: float, cx: float, cy: float, shape: tuple[int, ...]
+) -> tuple[NDArrayF, NDArrayF, NDArrayF, NDArrayF, npt.NDArray[np.bool_]]:
+    """``points`` (N,3) carried by ``T`` and projected: the points (N,3), their depth (N,; 1 where
+    behind the camera), u, v (N,) and whether each lands inside an image of ``shape`` (1 px margin)."""
+    p = points @ T[:3, :3].T + T[:3, 3]
+    z = p[:, 2]
+    zs = np.where(z > 1e-3, z, 1.0)
+    u = fx * p[:, 0] / zs + cx
+    v = fy * p[:, 1] / zs + cy
+    h, w = shape[:2]
+    inside = (z > 1e-3) & (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
+    return p, zs, u, v, inside
+
+
 def _sample(img: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF) -> NDArrayF:
     """Bilinear grey levels of ``img`` at (u, v) (N,) each."""
     mu = u.astype(np.float32).reshape(-1, 1)
@@ -221,14 +236,8 @@ def align(
         ref = _sample(pyr_t[level], template.uv[:, 0] * s, template.uv[:, 1] * s)
         gx_img = np.asarray(cv2.Sobel(img_c, cv2.CV_32F, 1, 0, ksize=3), np.float32) / np.float32(8.0)
         gy_img = np.asarray(cv2.Sobel(img_c, cv2.CV_32F, 0, 1, ksize=3), np.float32) / np.float32(8.0)
-        h, w = img_c.shape
         for _ in range(c.iterations):
-            p = X @ T[:3, :3].T + T[:3, 3]
-            z = p[:, 2]
-            zs = np.where(z > 1e-3, z, 1.0)
-            u = fx * p[:, 0] / zs + cx
-            v = fy * p[:, 1] / zs + cy
-            inside = (z > 1e-3) & (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
+            p, zs, u, v, inside = _project(X, T, fx, fy, cx, cy, img_c.shape)
             n_used = int(inside.sum())
             if n_used < c.min_pixels:
                 return None
@@ -257,13 +266,7 @@ def _huber_mean(r: NDArrayF, k: float) -> float:
 def _cost(template: Template, target: npt.NDArray[np.float32], K: NDArrayF, T: NDArrayF, config: PhotoConfig) -> float:
     """Mean Huber photometric cost of ``template`` carried into ``target`` (full size) by ``T``, the
     brightness offset fitted (the residuals' median); inf when fewer than ``min_pixels`` land."""
-    p = template.points @ T[:3, :3].T + T[:3, 3]
-    z = p[:, 2]
-    zs = np.where(z > 1e-3, z, 1.0)
-    u = K[0, 0] * p[:, 0] / zs + K[0, 2]
-    v = K[1, 1] * p[:, 1] / zs + K[1, 2]
-    h, w = target.shape
-    inside = (z > 1e-3) & (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
+    _, _, u, v, inside = _project(template.points, T, K[0, 0], K[1, 1], K[0, 2], K[1, 2], target.shape)
     if int(inside.sum()) < config.min_pixels:
         return float("inf")
     r = _sample(target, u[inside], v[inside]) - _sample(template.image, template.uv[inside, 0], template.uv[inside, 1])

@@ -599,12 +599,7 @@ class StereoVO:
             p = RX + t
             z = p[:, 2]
             r = np.column_stack([self._fx * p[:, 0] / z + self._cx, self._fy * p[:, 1] / z + self._cy]) - uv
-            J = np.zeros((len(p), 2, 3))
-            J[:, 0, 0] = self._fx / z
-            J[:, 0, 2] = -self._fx * p[:, 0] / z**2
-            J[:, 1, 1] = self._fy / z
-            J[:, 1, 2] = -self._fy * p[:, 1] / z**2
-            Jf = J.reshape(-1, 3)
+            Jf = self._projection_jacobian(p).reshape(-1, 3)
             rf = r.reshape(-1)
             a = np.abs(rf)
             w = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
@@ -649,11 +644,7 @@ class StereoVO:
         """
         x, y, z = points_curr[:, 0], points_curr[:, 1], points_curr[:, 2]
         n = len(points_curr)
-        J_proj = np.zeros((n, 2, 3))
-        J_proj[:, 0, 0] = self._fx / z
-        J_proj[:, 0, 2] = -self._fx * x / z**2
-        J_proj[:, 1, 1] = self._fy / z
-        J_proj[:, 1, 2] = -self._fy * y / z**2
+        J_proj = self._projection_jacobian(points_curr)
         skew = np.zeros((n, 3, 3))
         skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -z, y, -x
         skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = z, -y, x
@@ -661,6 +652,16 @@ class StereoVO:
         JtJ = np.einsum("nji,njk->ik", J, J)
         cov = self.config.sigma_px**2 * np.linalg.pinv(JtJ)
         return np.asarray(0.5 * (cov + cov.T), dtype=np.float64)
+
+    def _projection_jacobian(self, points: NDArrayF) -> NDArrayF:
+        """(N,2,3) derivative of the pixel position of ``points`` (N,3, camera frame) by the point."""
+        x, y, z = points[:, 0], points[:, 1], points[:, 2]
+        J = np.zeros((len(points), 2, 3))
+        J[:, 0, 0] = self._fx / z
+        J[:, 0, 2] = -self._fx * x / z**2
+        J[:, 1, 1] = self._fy / z
+        J[:, 1, 2] = -self._fy * y / z**2
+        return J
 
     def _needs_keyframe(self, kf: _Keyframe, T_kf_curr: NDArrayF, n_inliers: int) -> bool:
         c = self.config
