@@ -54,6 +54,8 @@ class CameraVo:
     unpaired: int = 0
     keyframe: npt.NDArray[np.bool_] | None = None
     """(N,) the frame became a keyframe (None: not recorded)."""
+    refined: npt.NDArray[np.bool_] | None = None
+    """(N,) the step is the photometric refinement of a keyframe motion (``VoStep.refined``; None: not recorded)."""
 
     def odometry(self, T_base_cam: NDArrayF) -> CameraOdometry:
         return CameraOdometry.from_steps(self.source, self.stamps, self.T_prev_curr, self.ok, T_base_cam, self.cov)
@@ -91,6 +93,8 @@ class CameraVo:
             "failures_by_reason": fails,
             "failed_intervals": [{"start": a, "end": b, "reason": r} for a, b, r in self.failed_intervals()],
             "median_inliers": float(np.median(self.n_inliers[1:][good])) if good.any() else 0.0,
+            "n_keyframes": int(self.keyframe.sum()) if self.keyframe is not None else None,
+            "n_refined": int(self.refined.sum()) if self.refined is not None else None,
             "median_ms": tm,
             # Frames over the time they took: keyframes cost several times a tracked frame, which a
             # median frame time would hide.
@@ -137,6 +141,7 @@ def _run_camera(run_path: str, camera: str, config: VoConfig) -> dict[str, Any]:
     ok = np.zeros(n, dtype=bool)
     inl = np.zeros(n, dtype=np.int64)
     kf = np.zeros(n, dtype=bool)
+    refined = np.zeros(n, dtype=bool)
     reasons: list[str] = []
     timings: dict[str, list[float]] = {}
     for i in range(n):
@@ -146,13 +151,14 @@ def _run_camera(run_path: str, camera: str, config: VoConfig) -> dict[str, Any]:
         ok[i] = step.ok
         inl[i] = step.n_inliers
         kf[i] = step.keyframe
+        refined[i] = step.refined
         if step.cov is not None:
             cov[i] = step.cov
         reasons.append(step.reason)
         for k, v in step.timings_ms.items():
             timings.setdefault(k, []).append(v)
     return {"stamps": src.stamps.copy(), "T": T, "ok": ok, "cov": cov, "reasons": reasons, "inliers": inl,
-            "timings": timings, "unpaired": src.unpaired, "keyframe": kf}
+            "timings": timings, "unpaired": src.unpaired, "keyframe": kf, "refined": refined}
 
 
 def run_image_vo(run: RunFolder, cameras: Sequence[str] | None = None, config: VoConfig | None = None,
@@ -182,7 +188,7 @@ def run_image_vo(run: RunFolder, cameras: Sequence[str] | None = None, config: V
     for c in cams:
         r = _CACHE[keys[c]]
         out.append(CameraVo(c, source_name(c), r["stamps"], r["T"], r["ok"], r["cov"], r["reasons"], r["inliers"],
-                            r["timings"], r["unpaired"], r["keyframe"]))
+                            r["timings"], r["unpaired"], r["keyframe"], r["refined"]))
     return out
 
 

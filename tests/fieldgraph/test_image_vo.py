@@ -75,6 +75,9 @@ def test_vo_tracks_the_drive_and_the_fused_estimate_is_accurate(report: dict) ->
         assert c["n_steps_ok"] > 0.6 * c["n_frames"], c
         assert c["drift"]["n_segments"] > 0
         assert c["drift"]["trans_pct"] < 5.0, c["drift"]  # a coarse bound: 320x240, 5 Hz, 8 m rows
+        # The photometric keyframe refinement ran, and only on keyframe steps.
+        assert 0 < c["n_refined"] <= c["n_keyframes"], c
+        assert c["fps"] > 0 and c["median_ms"]["photo"] >= 0.0
     fused = report["variants"]["fused_batch"]["ape_trans_m"]["rmse"]
     odo = report["variants"]["odometry_only"]["ape_trans_m"]["rmse"]
     assert fused < 0.08
