@@ -105,6 +105,8 @@ class Template:
     """(N,2) pixel positions in it."""
     points: NDArrayF
     """(N,3) the pixels' 3D points in the keyframe camera (m)."""
+    values: NDArrayF
+    """(N,) the pixels' grey levels in ``image``."""
 
 
 @dataclass
@@ -176,7 +178,7 @@ def make_template(left: Image, right: Image, K: NDArrayF, baseline_m: float, con
     z = fx * baseline_m / disp[ys, xs].astype(np.float64)
     uv = np.column_stack([xs, ys]).astype(np.float64)
     points = np.column_stack([(uv[:, 0] - cx) * z / fx, (uv[:, 1] - cy) * z / fy, z])
-    return Template(img, uv, points)
+    return Template(img, uv, points, img[ys, xs].astype(np.float64))
 
 
 def _pyramid(img: npt.NDArray[np.float32], levels: int) -> list[npt.NDArray[np.float32]]:
@@ -233,7 +235,7 @@ def align(
         s = 0.5**level
         img_c = pyr_c[level]
         fx, fy, cx, cy = K[0, 0] * s, K[1, 1] * s, K[0, 2] * s, K[1, 2] * s
-        ref = _sample(pyr_t[level], template.uv[:, 0] * s, template.uv[:, 1] * s)
+        ref = template.values if level == 0 else _sample(pyr_t[level], template.uv[:, 0] * s, template.uv[:, 1] * s)
         gx_img = np.asarray(cv2.Sobel(img_c, cv2.CV_32F, 1, 0, ksize=3), np.float32) / np.float32(8.0)
         gy_img = np.asarray(cv2.Sobel(img_c, cv2.CV_32F, 0, 1, ksize=3), np.float32) / np.float32(8.0)
         for _ in range(c.iterations):
@@ -243,8 +245,7 @@ def align(
                 return None
             pi, ui, vi, zi = p[inside], u[inside], v[inside], zs[inside]
             r = _sample(img_c, ui, vi) - ref[inside] - bias
-            ar = np.abs(r)
-            wts = np.where(ar <= c.huber, 1.0, c.huber / np.maximum(ar, 1e-12))
+            wts = huber_weights(r, c.huber)
             gx, gy = _sample(gx_img, ui, vi), _sample(gy_img, ui, vi)
             # d(grey)/d(point in the target camera), then the point's motion under Exp(xi): dp = w x p + dv.
             dI_dp = np.column_stack([gx * fx / zi, gy * fy / zi, -(gx * fx * pi[:, 0] + gy * fy * pi[:, 1]) / zi**2])
@@ -258,6 +259,12 @@ def align(
     return AlignResult(T, n_used, cost_before, _cost(template, pyr_c[0], K, T, c))
 
 
+def huber_weights(r: NDArrayF, k: float) -> NDArrayF:
+    """Iteratively-reweighted least-squares weights of residuals ``r`` under a Huber loss at ``k``."""
+    a = np.abs(r)
+    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
+
+
 def _huber_mean(r: NDArrayF, k: float) -> float:
     a = np.abs(r)
     return float(np.mean(np.where(a <= k, 0.5 * r * r, k * (a - 0.5 * k))))
@@ -269,5 +276,5 @@ def _cost(template: Template, target: npt.NDArray[np.float32], K: NDArrayF, T: N
     _, _, u, v, inside = _project(template.points, T, K[0, 0], K[1, 1], K[0, 2], K[1, 2], target.shape)
     if int(inside.sum()) < config.min_pixels:
         return float("inf")
-    r = _sample(target, u[inside], v[inside]) - _sample(template.image, template.uv[inside, 0], template.uv[inside, 1])
+    r = _sample(target, u[inside], v[inside]) - template.values[inside]
     return _huber_mean(r - float(np.median(r)), config.huber)

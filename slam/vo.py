@@ -53,7 +53,7 @@ from slam import se3
 from slam.camera import StereoCamera
 from slam.datasets.base import StereoSource
 from slam.errors import ConfigError
-from slam.photometric import PhotoConfig, Template, align, make_template
+from slam.photometric import PhotoConfig, Template, align, huber_weights, make_template
 from slam.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -374,9 +374,7 @@ class StereoVO:
                 times["photo"] += (time.perf_counter() - ts) * 1e3
                 if T_ref is not None:
                     T_prev_curr, refined = se3.inv(T_kf_prev) @ T_ref, True
-        step = VoStep(stamp, T_prev_curr, True, "ok", n_tracked, len(inliers), cov, made)
-        step.refined = refined
-        return finish(step)
+        return finish(VoStep(stamp, T_prev_curr, True, "ok", n_tracked, len(inliers), cov, made, refined=refined))
 
     def check_image(self, img: Image) -> VoReason | None:
         """``'glare'``, ``'no_texture'`` or None (usable) for a grayscale image (H,W uint8).
@@ -597,12 +595,9 @@ class StereoVO:
         uv = pts.astype(np.float64)
         for _ in range(5):
             p = RX + t
-            z = p[:, 2]
-            r = np.column_stack([self._fx * p[:, 0] / z + self._cx, self._fy * p[:, 1] / z + self._cy]) - uv
+            rf = (self.camera.left.project(p) - uv).reshape(-1)
             Jf = self._projection_jacobian(p).reshape(-1, 3)
-            rf = r.reshape(-1)
-            a = np.abs(rf)
-            w = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
+            w = huber_weights(rf, 1.0)
             t -= np.linalg.solve(Jf.T @ (Jf * w[:, None]) + 1e-9 * np.eye(3), Jf.T @ (rf * w))
         return se3.inv(se3.make_T(R, t))
 
