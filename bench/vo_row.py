@@ -53,16 +53,22 @@ def _setup(blind_front: bool) -> tuple[BlockConfig, SimConfig]:
 
 
 def _passes(run_dir: Path, gt: Trajectory) -> list[tuple[str, float, float]]:
-    """(name, t0, t1) of the up and back passes: where the base heads along / against the row."""
+    """(name, t0, t1) of the up and back passes: the straight drives along / against the row, the
+    headland turn between them left out (``both`` in the tables runs from the start of up to the end
+    of back, the turn included)."""
     world = json.loads((run_dir / "world.json").read_text())
     T_wb = np.asarray(world["T_world_block"])
     along = T_wb[:3, 0]
     heading = np.einsum("nij,j->ni", gt.poses[:, :3, :3], np.array([1.0, 0.0, 0.0])) @ along
     out = []
     for name, sign in (("up", 1.0), ("back", -1.0)):
-        m = heading * sign > 0.999
-        idx = np.where(m)[0]
-        out.append((name, float(gt.stamps[idx[0]]), float(gt.stamps[idx[-1]])))
+        # The longest run of consecutive poses within 2.6 deg of the row's direction. The first and
+        # last such pose would not do: the headland turn swings through the row's heading on its
+        # way round, and that window took in 6 m of the turn (frames 629-692 and 785-848 of 1477).
+        edges = np.diff(np.r_[0, (heading * sign > 0.999).astype(np.int8), 0])
+        starts, ends = np.where(edges == 1)[0], np.where(edges == -1)[0]
+        k = int(np.argmax(ends - starts))
+        out.append((name, float(gt.stamps[starts[k]]), float(gt.stamps[ends[k] - 1])))
     return out
 
 
@@ -196,6 +202,7 @@ def main() -> int:
         cam = blind["cameras"]["cam_front"]
         print(f"\nfront camera blinded for {BLIND_FRACTION:.0%} of the row ({cam['failed']} failed steps: "
               f"{cam['failures']}): dual drift {deg:+.1%} (target <= +20 %)")
+    print("(up, back: the straight passes; both: from the start of up to the end of back, the headland turn included)")
     speeds = ", ".join(f"{k} {c['fps']:.1f} fps" for k, c in clear["cameras"].items())
     print(f"VO speed: {speeds}")
     print("\nper keyframe step against the truth (camera axes x right, y down, z forward; rotation deg, translation mm):")

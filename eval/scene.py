@@ -161,6 +161,11 @@ class SceneConfig:
     hedge_height_m: float = 3.0
     """Height of the hedge that closes the surround on all four sides, metres (0: none): the horizon
     has texture too."""
+    hedge_cell_m: float = 0.6
+    """Cell of the hedge's mosaic, metres: jittered cells (each triangle with the leaf material's
+    own tint, vertices pushed in and out) read as foliage from a distance. The hedge was once 8 flat
+    panels per side, 16 m triangles with straight diagonal edges, and a front camera leaving the row
+    drifted 0.5 deg of yaw over the last 4 m towards them (stop 14, docs/vo.md)."""
     net_step_m: float = 2.0
     """Grid step of the hail-net mesh, metres."""
     net_coverage: float = 0.25
@@ -199,8 +204,8 @@ class SceneConfig:
         for g in self.gaps:
             if len(g) != 4 or not g[3] > 0:
                 raise ConfigError(f"scene: a gap is (row, u_m, height_m, radius_m > 0), got {g}")
-        if self.surround_m < 0 or self.hedge_height_m < 0:
-            raise ConfigError("scene: surround_m and hedge_height_m must be >= 0 metres")
+        if self.surround_m < 0 or self.hedge_height_m < 0 or not self.hedge_cell_m > 0:
+            raise ConfigError("scene: surround_m and hedge_height_m must be >= 0 metres, hedge_cell_m > 0")
         if not (self.ground_step_m > 0 and self.net_step_m > 0 and self.gravel_half_width_m >= 0):
             raise ConfigError("scene: ground_step_m and net_step_m must be > 0, gravel_half_width_m >= 0")
         if not (0 <= self.net_coverage <= 1 and 0 <= self.net_shade <= 1):
@@ -557,7 +562,8 @@ def build_scene(world: World, config: SceneConfig | None = None, seed: int = 0) 
     cfg = config or SceneConfig()
     crop = cfg.plants
     ss = np.random.SeedSequence(seed)
-    r_tex, r_plants, r_leaves, r_fruit = (np.random.default_rng(s) for s in ss.spawn(4))
+    # SeedSequence children are fixed by index: a new stream goes last, the others stay as they were
+    r_tex, r_plants, r_leaves, r_fruit, r_hedge = (np.random.default_rng(s) for s in ss.spawn(5))
     mesh = _Mesh()
     bc = world.config
     R2 = world.T_world_block[:2, :2]
@@ -595,20 +601,37 @@ def build_scene(world: World, config: SceneConfig | None = None, seed: int = 0) 
         mesh.add(gverts, np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]]), mat, ground_id[0])
 
     if cfg.surround_m > 0 and cfg.hedge_height_m > 0:
-        # the hedge: four vertical walls of foliage on the surround's edge, facing inwards
+        # the hedge: four vertical walls of foliage on the surround's edge, facing inwards, each a
+        # mosaic of jittered cells (see SceneConfig.hedge_cell_m) that follows the terrain
         R = cfg.surround_m
         hedge_xy = np.array([[u0 - R, v0 - R], [u1 + R, v0 - R], [u1 + R, v1 + R], [u0 - R, v1 + R]])
+        centre = hedge_xy.mean(axis=0)
         hv: list[NDArrayF] = []
-        ht: list[list[int]] = []
+        ht: list[NDArrayI] = []
+        first = 0
         for k4 in range(4):
-            edge = np.linspace(hedge_xy[k4], hedge_xy[(k4 + 1) % 4], 9)  # 8 panels per side follow the terrain
-            first = int(sum(len(x) for x in hv))
-            hv.append(np.concatenate([lift(edge, -0.3), lift(edge, cfg.hedge_height_m)]))
-            ne = len(edge)
-            for q_ in range(ne - 1):
-                ht.append([first + q_, first + q_ + 1, first + ne + q_ + 1])
-                ht.append([first + q_, first + ne + q_ + 1, first + ne + q_])
-        mesh.add(np.concatenate(hv), np.asarray(ht), "leaf", ground_id[0])
+            a_, b_ = hedge_xy[k4], hedge_xy[(k4 + 1) % 4]
+            side_m = float(np.linalg.norm(b_ - a_))
+            n_c = max(1, int(np.ceil(side_m / cfg.hedge_cell_m)))
+            n_r = max(1, int(np.ceil((cfg.hedge_height_m + 0.3) / cfg.hedge_cell_m)))
+            s_ = np.linspace(0.0, 1.0, n_c + 1)[:, None] + np.zeros(n_r + 1)
+            h_ = np.zeros(n_c + 1)[:, None] + np.linspace(-0.3, cfg.hedge_height_m, n_r + 1)
+            jit = r_hedge.uniform(-0.3, 0.3, (3, n_c + 1, n_r + 1)) * cfg.hedge_cell_m
+            s_[1:-1] += jit[0, 1:-1] / side_m  # the corners stay, so the sides meet
+            h_[:, 1:] += jit[1, :, 1:]  # the foot stays in the ground; the top is ragged
+            jit[2, [0, -1]] = 0.0
+            inward = centre - 0.5 * (a_ + b_)
+            inward /= np.linalg.norm(inward)
+            uv = a_ + (b_ - a_) * s_[..., None] + inward * jit[2][..., None]
+            hv.append(lift(uv.reshape(-1, 2), h_.reshape(-1)))
+            i_, j_ = np.meshgrid(np.arange(n_c), np.arange(n_r), indexing="ij")
+            q = first + (i_ * (n_r + 1) + j_).ravel()
+            c00, c10, c11, c01 = q, q + n_r + 1, q + n_r + 2, q + 1
+            flip = r_hedge.random(len(q)) < 0.5  # each cell's diagonal either way: no one edge direction
+            ht.append(np.where(flip[:, None], np.column_stack([c00, c10, c11]), np.column_stack([c00, c10, c01])))
+            ht.append(np.where(flip[:, None], np.column_stack([c00, c11, c01]), np.column_stack([c10, c11, c01])))
+            first += (n_c + 1) * (n_r + 1)
+        mesh.add(np.concatenate(hv), np.concatenate(ht), "leaf", ground_id[0])
 
     # 2. posts (octagonal, a face toward +-along and +-across: tag plates sit PLATE_GAP_M in front)
     n_post = len(world.posts)

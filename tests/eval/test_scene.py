@@ -118,3 +118,27 @@ def test_scene_is_deterministic_in_the_seed(small_world) -> None:  # type: ignor
     np.testing.assert_array_equal(a.vertices, b.vertices)
     np.testing.assert_array_equal(a.textures["leaf"][0], b.textures["leaf"][0])
     assert a.vertices.shape != c.vertices.shape or not np.array_equal(a.vertices, c.vertices)
+
+
+def test_the_hedge_is_a_mosaic_of_small_cells_without_one_edge_direction(small_world) -> None:  # type: ignore[no-untyped-def]
+    """Large flat triangles with parallel diagonals made a horizon of long straight edges, which a
+    front camera leaving the row tracked with a consistent yaw bias (docs/vo.md, stop 14)."""
+    cfg = SceneConfig()
+    scene = build_scene(small_world, cfg, seed=5)
+    hedge = (scene.tri_material == MAT["leaf"]) & (scene.tri_object == scene.object_ids("ground")[0])
+    tri = scene.vertices[scene.triangles[hedge]]  # (T,3,3)
+    assert hedge.sum() > 1000
+    edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2)
+    assert edges.max() < 2.5 * cfg.hedge_cell_m
+    # the top is ragged, not one straight line
+    top = tri[..., 2].max(axis=1)
+    assert np.ptp(top - small_world.terrain.height(tri[:, 0, :2])) > 0.3 * cfg.hedge_cell_m
+    # each cell's diagonal runs either way: the longest edge of a triangle slopes up to the left or right
+    longest = np.argmax(edges, axis=1)
+    a = tri[np.arange(len(tri)), longest]
+    b = tri[np.arange(len(tri)), (longest - 1) % 3]
+    d = b - a
+    horizontal = np.linalg.norm(d[:, :2], axis=1)
+    along = np.sign(d[:, 2]) * np.sign(d[:, 0] + 1e-3 * d[:, 1])
+    slanted = np.abs(d[:, 2]) > 0.3 * horizontal
+    assert 0.3 < float(np.mean(along[slanted] > 0)) < 0.7
