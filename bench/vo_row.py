@@ -59,16 +59,11 @@ def _passes(run_dir: Path, gt: Trajectory) -> list[tuple[str, float, float]]:
     world = json.loads((run_dir / "world.json").read_text())
     T_wb = np.asarray(world["T_world_block"])
     along = T_wb[:3, 0]
-    heading = np.einsum("nij,j->ni", gt.poses[:, :3, :3], np.array([1.0, 0.0, 0.0])) @ along
     out = []
     for name, sign in (("up", 1.0), ("back", -1.0)):
-        # The longest run of consecutive poses within 2.6 deg of the row's direction. The first and
-        # last such pose would not do: the headland turn swings through the row's heading on its
-        # way round, and that window took in 6 m of the turn (frames 629-692 and 785-848 of 1477).
-        edges = np.diff(np.r_[0, (heading * sign > 0.999).astype(np.int8), 0])
-        starts, ends = np.where(edges == 1)[0], np.where(edges == -1)[0]
-        k = int(np.argmax(ends - starts))
-        out.append((name, float(gt.stamps[starts[k]]), float(gt.stamps[ends[k] - 1])))
+        # within arccos 0.999 = 2.56 deg: the longest straight run, not the first to the last such pose
+        a, b = metrics.straight_pass(gt, sign * along, float(np.degrees(np.arccos(0.999))))
+        out.append((name, float(gt.stamps[a]), float(gt.stamps[b - 1])))
     return out
 
 

@@ -536,6 +536,26 @@ def kitti_drift(
 
 
 # --- one-call evaluation --------------------------------------------------------------------------
+def straight_pass(traj: Trajectory, direction: npt.ArrayLike, max_angle_deg: float = 2.6) -> tuple[int, int]:
+    """``(start, stop)`` (stop exclusive) of the longest run of consecutive poses whose body x axis
+    lies within ``max_angle_deg`` of ``direction`` (3,): one straight drive along a row.
+
+    The longest run, not the first to the last such pose: a headland turn swings through the row's
+    heading on its way round, and that window took in 6 m of the turn on the rendered row
+    (docs/vo.md, stop 14). Raises ConfigError when no pose qualifies."""
+    _check_nonempty(traj, "straight_pass")
+    d = np.asarray(direction, dtype=np.float64).reshape(3)
+    if not np.linalg.norm(d) > 0 or not 0 < max_angle_deg < 180:
+        raise ConfigError(f"straight_pass: need a non-zero direction and 0 < max_angle_deg < 180, got {d}, {max_angle_deg}")
+    heading = traj.poses[:, :3, 0] @ (d / np.linalg.norm(d))
+    edges = np.diff(np.r_[0, (heading > np.cos(np.radians(max_angle_deg))).astype(np.int8), 0])
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    if len(starts) == 0:
+        raise ConfigError(f"straight_pass: no pose heads within {max_angle_deg} deg of {d.tolist()}")
+    k = int(np.argmax(stops - starts))
+    return int(starts[k]), int(stops[k])
+
+
 def _json_safe(value: Any) -> Any:
     """Plain Python types with NaN/inf turned into None, so ``json.dumps(..., allow_nan=False)`` works."""
     if isinstance(value, dict):

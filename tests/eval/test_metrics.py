@@ -448,3 +448,22 @@ def test_evaluate_synthetic_line_uses_vineyard_lengths():
     assert out["settings"]["max_diff_s"] == 0.01
     assert out["n_matched"] == len(ref)
     assert isinstance(out["ape_trans_m"]["rmse"], float)
+
+
+def test_straight_pass_is_the_longest_straight_run_not_first_to_last() -> None:
+    """A drive along +x, a swing out to -50 deg and back round through +x (as a headland turn does
+    before its U-turn), then on to +120 deg: the pass must stop where the straight drive ends."""
+    yaw = np.r_[np.zeros(100), np.linspace(0.0, -50.0, 20), np.linspace(-50.0, 120.0, 40)]
+    poses = np.repeat(np.eye(4)[None], len(yaw), axis=0)
+    c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+    poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c
+    traj = Trajectory(np.arange(len(yaw), dtype=float), poses)
+    along = np.flatnonzero(np.abs(yaw) < 2.6)
+    assert along[-1] > 110  # the swing back passes through +x: first-to-last would run into the turn
+    assert fm.straight_pass(traj, [1.0, 0.0, 0.0], 2.6) == (0, 101)  # the turn's first pose is still at 0 deg
+    a, b = fm.straight_pass(traj, [np.cos(np.radians(120.0)), np.sin(np.radians(120.0)), 0.0], 2.6)
+    assert a > 150 and b == len(yaw)
+    with pytest.raises(ConfigError):
+        fm.straight_pass(traj, [0.0, 0.0, 1.0], 2.6)
+    with pytest.raises(ConfigError):
+        fm.straight_pass(traj, [0.0, 0.0, 0.0], 2.6)
