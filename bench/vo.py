@@ -22,7 +22,7 @@ the defaults without the photometric keyframe refinement (``photometric=False``)
 are each step's ``VoStep.timings_ms``; a stage's median and p95 are over the frames where it ran
 (detect, stereo and photo only run on keyframes).
 
-    .venv/bin/python bench/vo.py [--no-render] [--json out/vo.json]
+    .venv/bin/python bench/vo.py [--no-render] [--repeats 3] [--json out/vo.json]
 """
 
 from __future__ import annotations
@@ -138,12 +138,13 @@ def time_vo(camera: StereoCamera, pairs: list[tuple[Image, Image]], config: VoCo
 
 def _print(name: str, results: dict[str, dict[str, Any]]) -> None:
     print(f"\n{name}")
-    head = f"{'config':<22} {'fps':>6} {'kf':>4} {'ok':>4} {'inl':>5}"
+    head = f"{'config':<22} {'fps':>6} {'fps runs':>14} {'kf':>4} {'ok':>4} {'inl':>5}"
     for s in STAGES:
         head += f" {s + ' med':>11} {'p95':>6}"
     print(head)
     for cfg, r in results.items():
-        line = f"{cfg:<22} {r['fps']:6.0f} {r['keyframes']:4d} {r['ok']:4d} {r['median_inliers']:5.0f}"
+        runs = "/".join(f"{x:.0f}" for x in r.get("fps_runs", [r["fps"]]))
+        line = f"{cfg:<22} {r['fps']:6.0f} {runs:>14} {r['keyframes']:4d} {r['ok']:4d} {r['median_inliers']:5.0f}"
         for s in STAGES:
             line += f" {r[s]['median_ms']:11.2f} {r[s]['p95_ms']:6.2f}"
         print(line)
@@ -155,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--render-frames", type=int, default=60, help="rendered vineyard frames")
     ap.add_argument("--no-render", action="store_true", help="skip the rendered vineyard sequence")
     ap.add_argument("--json", type=Path, help="write every number to this JSON file")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="runs of every configuration, interleaved; the run with the median frames/s is reported")
     args = ap.parse_args(argv)
 
     cv2.setNumThreads(1)
@@ -169,10 +172,16 @@ def main(argv: list[str] | None = None) -> int:
           f"stage times in ms (median over frames where it ran, p95)")  # fmt: skip
     report: dict[str, Any] = {}
     for seq, (camera, pairs) in sequences.items():
+        # Interleaved repeats: a slow spell of this shared machine then hits every configuration alike.
+        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in CONFIGS}
+        for _ in range(max(1, args.repeats)):
+            for cfg_name, cfg in CONFIGS.items():
+                runs[cfg_name].append(time_vo(camera, pairs, cfg))
         res = {}
-        for cfg_name, cfg in CONFIGS.items():
-            res[cfg_name] = time_vo(camera, pairs, cfg)
-        _print(f"{seq}: {len(pairs)} frames", res)
+        for cfg_name, rs in runs.items():
+            fps = [r["fps"] for r in rs]
+            res[cfg_name] = dict(rs[int(np.argsort(fps)[len(fps) // 2])], fps_runs=fps)
+        _print(f"{seq}: {len(pairs)} frames, the median of {len(fps)} interleaved runs per configuration", res)
         report[seq] = res
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
