@@ -535,7 +535,6 @@ def kitti_drift(
     }
 
 
-# --- one-call evaluation --------------------------------------------------------------------------
 def straight_pass(traj: Trajectory, direction: npt.ArrayLike, max_angle_deg: float = 2.6) -> tuple[int, int]:
     """``(start, stop)`` (stop exclusive) of the longest run of consecutive poses whose body x axis
     lies within ``max_angle_deg`` of ``direction`` (3,): one straight drive along a row.
@@ -556,6 +555,7 @@ def straight_pass(traj: Trajectory, direction: npt.ArrayLike, max_angle_deg: flo
     return int(starts[k]), int(stops[k])
 
 
+# --- one-call evaluation --------------------------------------------------------------------------
 def _json_safe(value: Any) -> Any:
     """Plain Python types with NaN/inf turned into None, so ``json.dumps(..., allow_nan=False)`` works."""
     if isinstance(value, dict):
