@@ -156,8 +156,7 @@ def make_template(left: Image, right: Image, K: NDArrayF, baseline_m: float, con
         lo = cv2.erode(np.where(valid, disp, 1e6).astype(np.float32), kernel)
         valid &= (hi - lo) < np.maximum(c.smooth_max_range_px, c.smooth_max_range_rel * disp)
     img = left.astype(np.float32)
-    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3) / np.float32(8.0)
-    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3) / np.float32(8.0)
+    gx, gy = _gradients(img)
     score = np.where(valid, np.hypot(gx, gy), np.float32(0.0))
     s = c.cell_px
     hc, wc = h // s, w // s
@@ -179,6 +178,14 @@ def make_template(left: Image, right: Image, K: NDArrayF, baseline_m: float, con
     uv = np.column_stack([xs, ys]).astype(np.float64)
     points = np.column_stack([(uv[:, 0] - cx) * z / fx, (uv[:, 1] - cy) * z / fy, z])
     return Template(img, uv, points, img[ys, xs].astype(np.float64))
+
+
+def _gradients(img: npt.NDArray[np.float32]) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """(H,W) x and y grey-level gradients of ``img`` (3x3 Sobel / 8: grey levels per px), the pixel
+    selection's and the alignment's alike."""
+    gx = np.asarray(cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3), np.float32) / np.float32(8.0)
+    gy = np.asarray(cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3), np.float32) / np.float32(8.0)
+    return gx, gy
 
 
 def _pyramid(img: npt.NDArray[np.float32], levels: int) -> list[npt.NDArray[np.float32]]:
@@ -236,8 +243,7 @@ def align(
         img_c = pyr_c[level]
         fx, fy, cx, cy = K[0, 0] * s, K[1, 1] * s, K[0, 2] * s, K[1, 2] * s
         ref = template.values if level == 0 else _sample(pyr_t[level], template.uv[:, 0] * s, template.uv[:, 1] * s)
-        gx_img = np.asarray(cv2.Sobel(img_c, cv2.CV_32F, 1, 0, ksize=3), np.float32) / np.float32(8.0)
-        gy_img = np.asarray(cv2.Sobel(img_c, cv2.CV_32F, 0, 1, ksize=3), np.float32) / np.float32(8.0)
+        gx_img, gy_img = _gradients(img_c)
         for _ in range(c.iterations):
             p, zs, u, v, inside = _project(X, T, fx, fy, cx, cy, img_c.shape)
             n_used = int(inside.sum())
