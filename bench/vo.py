@@ -16,8 +16,7 @@ Single core: ``OMP_NUM_THREADS`` & co. are set to 1 before numpy is imported, ``
 and the process is pinned to one CPU (``os.sched_setaffinity``). Every configuration is timed in
 the same run: ``before`` is the VO as it was before issue 4 (KLT stereo from zero disparity, no
 gain compensation, frame-to-frame KLT, no pre-smoothing, no photometric refinement:
-``VoConfig(stereo_matcher="klt", stereo_gain_compensation=False, track_from="previous",
-presmooth_sigma_px=0.0, photometric=False)``), ``ours`` the current defaults, ``ours, PnP only``
+``slam.vo.plain_klt_config()``), ``ours`` the current defaults, ``ours, PnP only``
 the defaults without the photometric keyframe refinement (``photometric=False``). The stage times
 are each step's ``VoStep.timings_ms``; a stage's median and p95 are over the frames where it ran
 (detect, stereo and photo only run on keyframes).
@@ -50,18 +49,16 @@ import numpy.typing as npt  # noqa: E402
 from slam.camera import CameraModel, StereoCamera  # noqa: E402
 from slam.datasets import EurocStereo  # noqa: E402
 from slam.trajectory import atomic_write_text  # noqa: E402
-from slam.vo import StereoVO, VoConfig  # noqa: E402
+from slam.vo import StereoVO, VoConfig, plain_klt_config  # noqa: E402
 
 Image = npt.NDArray[np.uint8]
 EUROC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc_v101_micro_stereo_imu"
 STAGES = ("check", "detect", "stereo", "track", "pnp", "photo", "total")
-_BEFORE = VoConfig(stereo_matcher="klt", stereo_gain_compensation=False, track_from="previous", presmooth_sigma_px=0.0,
-                   photometric=False)
 CONFIGS = {
-    "before": _BEFORE,
+    "before": plain_klt_config(),
     "ours": VoConfig(),
     "ours, PnP only": VoConfig(photometric=False),
-    "before, kf every frame": replace(_BEFORE, kf_min_inliers=10**6),
+    "before, kf every frame": plain_klt_config(kf_min_inliers=10**6),
     "ours, kf every frame": replace(VoConfig(), kf_min_inliers=10**6),
 }
 W, H = 640, 480

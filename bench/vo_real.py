@@ -40,15 +40,12 @@ from slam.datasets import EurocStereo, KittiMono
 from slam.imu import integrate_gyro
 from slam.mono_vo import MonoVoConfig, direction_error_deg, rotation_error_deg, run_mono_vo
 from slam.trajectory import atomic_write_text
-from slam.vo import VoConfig, run_vo
+from slam.vo import VoConfig, plain_klt_config, run_vo
 
 NDArrayF = npt.NDArray[np.float64]
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 KITTI = DATA / "kitti_odometry_mono_snippets" / "KITTI_sequence_1"
 EUROC = DATA / "euroc_v101_micro_stereo_imu"
-#: The stereo matcher as it was before issue 4 (the baseline column).
-VO_BEFORE = VoConfig(stereo_matcher="klt", stereo_gain_compensation=False, track_from="previous", presmooth_sigma_px=0.0,
-                     photometric=False)
 
 
 def _stats(x: list[float]) -> dict[str, float]:
@@ -90,7 +87,7 @@ def euroc() -> dict[str, Any]:
         return R_body_left.T @ R_b0_b1 @ R_body_left  # the same rotation, in the rectified left camera
 
     out: dict[str, Any] = {"gyro_bias_rad_s": bias.tolist()}
-    for name, cfg in (("before (klt, no gain)", VO_BEFORE), ("ours", VoConfig())):
+    for name, cfg in (("before (klt, no gain)", plain_klt_config()), ("ours", VoConfig())):
         traj, steps = run_vo(src, cfg)
         per_step = []
         for k in range(1, len(steps)):

@@ -72,12 +72,17 @@ class PhotoConfig:
     min_pixels: int = 200
     """Fewer template pixels than this inside the target image: no alignment (count)."""
     min_step: float = 1e-6
-    """A level ends when no pose component of a Gauss-Newton step exceeds this (rad or m)."""
+    """The full-size level ends when no pose component of a Gauss-Newton step exceeds this (rad or m)."""
+    coarse_min_step: float = 1e-4
+    """The same for the coarser pyramid levels (rad or m), which only bring the pose into the full
+    level's basin: on the rendered row 1e-4 and 1e-3 gave the same drift to four digits as 1e-6, with
+    a fifth to a quarter less alignment time (docs/vo.md)."""
 
     def __post_init__(self) -> None:
         positive = {"n_pixels": self.n_pixels, "cell_px": self.cell_px, "per_cell": self.per_cell,
                     "max_disparity_px": self.max_disparity_px, "levels": self.levels,
-                    "iterations": self.iterations, "huber": self.huber, "min_pixels": self.min_pixels}  # fmt: skip
+                    "iterations": self.iterations, "huber": self.huber, "min_pixels": self.min_pixels,
+                    "min_step": self.min_step, "coarse_min_step": self.coarse_min_step}  # fmt: skip
         for name, value in positive.items():
             if not value > 0:
                 raise ConfigError(f"PhotoConfig.{name}: must be > 0, got {value}")
@@ -260,7 +265,7 @@ def align(
             step = -np.linalg.solve(J.T @ Jw + 1e-6 * np.eye(7), Jw.T @ r)
             T = se3.exp_se3(step[:6]) @ T
             bias += float(step[6])
-            if float(np.abs(step[:6]).max()) < c.min_step:
+            if float(np.abs(step[:6]).max()) < (c.min_step if level == 0 else c.coarse_min_step):
                 break
     return AlignResult(T, n_used, cost_before, _cost(template, pyr_c[0], K, T, c))
 

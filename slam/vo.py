@@ -225,6 +225,16 @@ class VoConfig:
                               f"{self.klt_window_px}/{self.klt_levels}")  # fmt: skip
 
 
+def plain_klt_config(**overrides: object) -> VoConfig:
+    """The plain KLT pipeline, the VO as it was first built and the benches' baseline column: stereo
+    by KLT from zero disparity without gain compensation, frame-to-frame tracking, no presmoothing,
+    PnP only. ``overrides``: further :class:`VoConfig` fields."""
+    fields: dict[str, object] = dict(stereo_matcher="klt", stereo_gain_compensation=False, track_from="previous",
+                                     presmooth_sigma_px=0.0, photometric=False)  # fmt: skip
+    fields.update(overrides)
+    return VoConfig(**fields)  # type: ignore[arg-type]
+
+
 @dataclass
 class VoStep:
     """The motion measured from the previous frame to this one.
@@ -565,12 +575,18 @@ class StereoVO:
         (``points_kf`` (N,3) in ``old``, seen at ``pts`` (N,2) here). The result is dropped when the
         alignment fails or moves the PnP motion by more than ``photo_max_change_deg`` / ``_m``."""
         c, new = self.config, self._kf
-        if not c.photometric or new is None or old.template is None or new.template is None or old.image is None:
+        if not c.photometric or new is None:
             return None
+        # Only the template that is aligned needs to exist (fewer than min_pixels qualifying pixels
+        # leave a keyframe without one); the other keyframe gives its image.
         if T_kf_curr[2, 3] >= 0.0:
+            if new.template is None or old.image is None:
+                return None
             res = align(new.template, old.image, self.K, T_kf_curr, c.photo)
             T = None if res is None else res.T_target_template
         else:
+            if old.template is None:
+                return None
             res = align(old.template, left, self.K, se3.inv(T_kf_curr), c.photo)
             T = None if res is None else se3.inv(res.T_target_template)
         if T is None or res is None or not res.cost_after <= res.cost_before:

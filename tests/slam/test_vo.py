@@ -16,7 +16,7 @@ from slam.camera import CameraModel, StereoCamera
 from slam.errors import ConfigError
 from slam.imu import integrate_gyro
 from slam.photometric import PhotoConfig, Template, align, make_template
-from slam.vo import StereoVO, VoConfig, run_vo
+from slam.vo import StereoVO, VoConfig, plain_klt_config, run_vo
 
 NDArrayF = npt.NDArray[np.float64]
 EUROC = "euroc_v101_micro_stereo_imu"
@@ -257,6 +257,10 @@ def test_config_validation() -> None:
         VoConfig(presmooth_sigma_px=-1.0)
     with pytest.raises(ConfigError, match="klt_window_contracting_px"):
         VoConfig(klt_window_contracting_px=8)
+    plain = plain_klt_config(kf_min_inliers=500)
+    assert (plain.stereo_matcher, plain.track_from, plain.photometric, plain.kf_min_inliers) == ("klt", "previous", False, 500)
+    with pytest.raises(ConfigError, match="track_from"):
+        plain_klt_config(track_from="frame")
 
 
 # --- real images: EuRoC V1_01 snippet, rotation against the integrated gyro -------------------------
@@ -393,9 +397,34 @@ def test_refinement_uses_the_nearer_keyframe(scene: PlaneScene, direction: float
     assert checked >= 1
 
 
+@pytest.mark.parametrize("direction", [1.0, -1.0], ids=["forward", "backward"])
+def test_refinement_needs_only_the_aligned_template(scene: PlaneScene, direction: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A keyframe can lack a template (too few qualifying pixels). Only the aligned one must exist:
+    the new keyframe's going forwards, the old one's going backwards; the other keyframe lends its image."""
+    import slam.vo as vo_module
+
+    real = vo_module.make_template
+    n_calls = [0]
+
+    def first_or_later(*args: object, **kwargs: object) -> Template | None:
+        n_calls[0] += 1
+        wanted = n_calls[0] > 1 if direction > 0 else n_calls[0] == 1  # forwards: no template on keyframe 0
+        return real(*args, **kwargs) if wanted else None  # type: ignore[arg-type]
+
+    monkeypatch.setattr(vo_module, "make_template", first_or_later)
+    vo = StereoVO(CAMERA, VoConfig())
+    for k in range(8):
+        step = vo.process(0.1 * k, *scene.pair(_along_z(k, direction)))
+        if step.keyframe and k > 0:
+            assert step.refined, f"frame {k}: the first keyframe step was not refined"
+            break
+    else:
+        pytest.fail("no keyframe after the first")
+
+
 def test_photo_config_validation() -> None:
     for bad in ({"max_disparity_px": 50}, {"dense_matcher": "census"}, {"block_px": 4}, {"block_px": 3},
-                {"smooth_window_px": 4}, {"n_pixels": 0}, {"min_disparity_px": 0.0}):  # fmt: skip
+                {"smooth_window_px": 4}, {"n_pixels": 0}, {"min_disparity_px": 0.0}, {"coarse_min_step": 0.0}):  # fmt: skip
         with pytest.raises(ConfigError):
             PhotoConfig(**bad)  # type: ignore[arg-type]
     PhotoConfig(dense_matcher="sgbm", block_px=3)
