@@ -32,12 +32,25 @@ def from_dict(cls: type[Any], data: Any, where: str = "config", base: Any = None
     unknown = sorted(set(map(str, data)) - set(names))
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(names)}")
-    kwargs = {k: _convert(hints[k], v, f"{where}.{k}", None if base is None else getattr(base, k))
-              for k, v in data.items()}  # fmt: skip
+    kwargs = {k: _convert(hints[k], v, f"{where}.{k}", _field_base(cls, k, base)) for k, v in data.items()}
     try:
         return cls(**kwargs) if base is None else dataclasses.replace(base, **kwargs)
     except ConfigError as e:
         raise ConfigError(_located(str(e), where)) from None
+
+
+def _field_base(cls: type[Any], name: str, base: Any) -> Any:
+    """The value a key of ``cls`` overrides: ``base``'s, else the field's own default. A nested
+    dataclass section given in part then keeps the field's default for the rest, which may differ
+    from its class's defaults (``GraphConfig.vo_measured_floor`` is not ``OdomNoise()``)."""
+    if base is not None:
+        return getattr(base, name)
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
 
 
 def _located(msg: str, where: str) -> str:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import pytest
@@ -58,6 +58,22 @@ def test_base_keeps_what_the_mapping_does_not_set() -> None:
     base = Outer(mode="slow", count=9, inner=Inner(size_m=4.0, labels=("p",)))
     cfg = from_dict(Outer, {"count": 1, "inner": {"hue_deg": [5, 6]}}, base=base)
     assert cfg == Outer(mode="slow", count=1, inner=Inner(size_m=4.0, hue_deg=(5.0, 6.0), labels=("p",)))
+
+
+@dataclass(frozen=True)
+class Tuned:
+    """A nested field whose default is not its class's default."""
+
+    inner: Inner = field(default_factory=lambda: Inner(size_m=7.0, labels=("t",)))
+
+
+def test_a_partial_section_keeps_the_fields_own_default() -> None:
+    cfg = from_dict(Tuned, {"inner": {"hue_deg": [1, 2]}})
+    assert cfg.inner == Inner(size_m=7.0, hue_deg=(1.0, 2.0), labels=("t",))  # not Inner()'s 1.0 and ("a",)
+    from slam.build import GraphConfig
+
+    floor = from_dict(GraphConfig, {"vo_measured_floor": {"trans_frac": 0.01}}).vo_measured_floor
+    assert floor == replace(GraphConfig().vo_measured_floor, trans_frac=0.01)
 
 
 def test_not_a_mapping() -> None:
