@@ -124,6 +124,27 @@ def _dual(odoms: list[Any], gt: Trajectory) -> tuple[Trajectory, Any]:
     return Trajectory(traj.stamps, np.einsum("ij,njk->nik", T_fix, traj.poses)), rep
 
 
+def graph_step_nees(odoms: list[Any], gt: Trajectory, passes: list[tuple[str, float, float]]) -> dict[str, Any]:
+    """The graph's VO steps (0.5 s keyframe steps, base frame) against the truth inside the passes:
+    ``eval.metrics.step_nees`` per source (each camera alone, then both fused) and the errors' std."""
+    out: dict[str, Any] = {}
+    for label, sources in (("vo_front", ("vo_front",)), ("vo_rear", ("vo_rear",)), ("dual", ("vo_front", "vo_rear"))):
+        cfg = GraphConfig(sources=sources + ("motion", "prior"))
+        T0 = gt.interpolate([odoms[0].trajectory.stamps[0]]).poses[0]
+        pg, rep = build_graph(GraphInputs(odometry=odoms), cfg, T_world_base0=T0)
+        st = pg.stamps_array()
+        G = gt.interpolate(st).poses
+        inside = [s for s in rep.steps if s.sources != ("motion",)
+                  and any(a <= st[s.i] and st[s.i + 1] <= b for _, a, b in passes)]  # fmt: skip
+        T_true = np.array([se3.inv(G[s.i]) @ G[s.i + 1] for s in inside])
+        T_est = np.array([s.T_i_j for s in inside])
+        r = metrics.step_nees(T_true, T_est, np.array([s.cov for s in inside]))
+        xi = np.array([se3.log_se3(se3.inv(a) @ b) for a, b in zip(T_true, T_est)])
+        sig = np.sqrt(np.array([np.diag(s.cov) for s in inside]))
+        out[label] = {**r, "err_std": xi.std(axis=0).tolist(), "sigma_median": np.median(sig, axis=0).tolist()}
+    return out
+
+
 def run_case(out: Path, seed: int, blind_front: bool, reuse: bool = False, config: VoConfig | None = None) -> dict[str, Any]:
     block, sim = _setup(blind_front)
     run_dir = out / ("blind_front" if blind_front else "clear")
@@ -152,6 +173,7 @@ def run_case(out: Path, seed: int, blind_front: bool, reuse: bool = False, confi
             "keyframe_steps": {name: keyframe_step_errors(v, gt, run.rig.cameras[v.camera].T_base_cam, a, b)
                                for name, a, b in passes},
         }
+    res["graph_nees"] = graph_step_nees(odoms, gt, passes)
     res["dual"] = {name: _drift(dual, gt, a, b) for name, a, b in passes}
     res["dual"]["both"] = _drift(dual, gt, passes[0][1], passes[1][2])
     return res
@@ -209,6 +231,17 @@ def main() -> int:
             print(f"{cam:<11}{p:<6}{k['n']:>6}{k['step_m']:>7.2f}  {' '.join(f'{x:+.4f}' for x in k['rot_mean_deg']):<26}"
                   f"{' '.join(f'{x:.4f}' for x in k['rot_std_deg']):<24}{' '.join(f'{x:.1f}' for x in ratio):<26}"
                   f"{k['trans_mean_mm'][2]:>+12.2f}")
+    gn = clear["graph_nees"]
+    print(f"\nthe VO's weight in the graph (GraphConfig defaults: vo_cov_inflation {GraphConfig().vo_cov_inflation}): "
+          "0.5 s keyframe steps inside the passes, base frame (x forward, y left, z up)")
+    print(f"{'source':<10}{'steps':>6}  {'error std rot deg x y z':<25}{'sigma rot deg':<23}{'error std mm x y z':<20}"
+          f"{'sigma mm':<17}{'NEES per axis rx ry rz tx ty tz':<33}{'per dof':>8}")
+    for label, g in gn.items():
+        e, sg = np.asarray(g["err_std"]), np.asarray(g["sigma_median"])
+        print(f"{label:<10}{g['n']:>6}  {' '.join(f'{x:.4f}' for x in np.degrees(e[:3])):<25}"
+              f"{' '.join(f'{x:.4f}' for x in np.degrees(sg[:3])):<23}{' '.join(f'{x:.2f}' for x in 1e3 * e[3:]):<20}"
+              f"{' '.join(f'{x:.2f}' for x in 1e3 * sg[3:]):<17}{' '.join(f'{x:.2f}' for x in g['per_axis']):<33}"
+              f"{g['nees_per_dof']:>8.2f}")
     for label, other in compare.items():
         print(f"\n{label}, same images:")
         for cam, c in other["cameras"].items():

@@ -555,6 +555,27 @@ def straight_pass(traj: Trajectory, direction: npt.ArrayLike, max_angle_deg: flo
     return int(starts[k]), int(stops[k])
 
 
+def step_nees(T_true: npt.ArrayLike, T_est: npt.ArrayLike, cov: npt.ArrayLike) -> dict[str, Any]:
+    """How well the covariances of N relative motions describe their errors.
+
+    ``T_true``, ``T_est`` (N,4,4): the true and the estimated motions; ``cov`` (N,6,6): the
+    estimate's covariance of a right perturbation ``T_est = T_true @ Exp(xi)``, ``xi = [rot (rad),
+    trans (m)]`` (GTSAM's order and convention). Returns ``per_axis`` (6,): the mean of
+    ``xi_k^2 / cov_kk`` per component, and ``nees_per_dof``: the mean of ``xi^T cov^-1 xi / 6``; both
+    are 1 for covariances that fit, below 1 for pessimistic ones (a tenth: sigmas three times too
+    large), above for optimistic ones. ``n``: N."""
+    A, B, C = (np.asarray(x, dtype=np.float64) for x in (T_true, T_est, cov))
+    n = len(A)
+    if A.shape != (n, 4, 4) or B.shape != (n, 4, 4) or C.shape != (n, 6, 6) or n == 0:
+        raise ConfigError(f"step_nees: need (N,4,4), (N,4,4), (N,6,6) with N > 0, got {A.shape}, {B.shape}, {C.shape}")
+    xi = np.array([se3.log_se3(se3.inv(a) @ b) for a, b in zip(A, B)])
+    var = np.einsum("nkk->nk", C)
+    if not (var > 0).all():
+        raise ConfigError("step_nees: every covariance needs a positive diagonal")
+    full = np.einsum("ni,ni->n", xi, np.linalg.solve(C, xi[:, :, None])[:, :, 0])
+    return {"per_axis": (xi**2 / var).mean(axis=0).tolist(), "nees_per_dof": float(full.mean() / 6.0), "n": n}
+
+
 # --- one-call evaluation --------------------------------------------------------------------------
 def _json_safe(value: Any) -> Any:
     """Plain Python types with NaN/inf turned into None, so ``json.dumps(..., allow_nan=False)`` works."""

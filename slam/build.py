@@ -48,11 +48,16 @@ class GraphConfig:
     """Noise of each stereo VO source per step."""
     wheel_noise: OdomNoise = field(default_factory=_wheel_noise)
     """Noise of wheel odometry per step (planar: z, roll, pitch loose)."""
-    vo_cov_inflation: float = 3.0
+    vo_cov_inflation: float = 0.5
     """A VO source with measured step covariances (image VO): each sigma is the larger of
-    ``vo_measured_floor``'s and this factor times the measured one (the inlier-geometry covariance
-    ignores depth noise and biases, so it is optimistic); 0 ignores measured covariances (such a
-    source then gets ``vo_noise`` like any other)."""
+    ``vo_measured_floor``'s and this factor times the measured one; 0 ignores measured covariances
+    (such a source then gets ``vo_noise`` like any other). The measured covariance assumes 1 px of
+    feature noise (``VoConfig.sigma_px``) and PnP's geometry; the tracks are better than that and the
+    photometric refinement better again: on the rendered 60 m row the graph steps' rotation errors
+    were a tenth of the sigmas that a factor of 3 gave (normalized squared errors 0.008-0.015),
+    translation a third to a seventh. 0.5 puts them at about the floor's (rotation NEES 0.3-0.4,
+    translation 0.4-1.4, seed 1 of the row); the pixels demo's fused ATE under the net fell from
+    0.150 to 0.057 m (docs/vo.md)."""
     vo_measured_floor: OdomNoise = field(default_factory=lambda: OdomNoise(
         trans_frac=0.005, rot_rad_per_m=0.0005, rot_frac=0.01, min_trans_m=0.002, min_rot_rad=0.0005))
     """The least sigma a VO step with a measured covariance gets (0.5 % of distance, 0.03 deg/m):

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from eval import metrics as fm
 from slam import se3
@@ -467,3 +468,23 @@ def test_straight_pass_is_the_longest_straight_run_not_first_to_last() -> None:
         fm.straight_pass(traj, [0.0, 0.0, 1.0], 2.6)
     with pytest.raises(ConfigError):
         fm.straight_pass(traj, [0.0, 0.0, 0.0], 2.6)
+
+
+def test_step_nees_is_one_for_fitting_covariances_and_scales_with_them() -> None:
+    """Errors drawn from the covariance itself give 1 per axis and per dof; sigmas twice as large give 1/4."""
+    rng = np.random.default_rng(4)
+    n = 4000
+    sig = np.array([0.001, 0.002, 0.0005, 0.003, 0.001, 0.002])
+    L = np.diag(sig) @ np.linalg.qr(rng.normal(size=(6, 6)))[0]  # a full (correlated) covariance
+    cov = np.broadcast_to(L @ L.T, (n, 6, 6))
+    T_true = np.array([se3.make_T(Rotation.from_rotvec(rng.normal(0, 0.1, 3)).as_matrix(), rng.normal(0, 0.5, 3))
+                       for _ in range(n)])  # fmt: skip
+    xi = rng.normal(size=(n, 6)) @ L.T
+    T_est = np.array([t @ se3.exp_se3(x) for t, x in zip(T_true, xi)])
+    r = fm.step_nees(T_true, T_est, cov)
+    assert r["n"] == n
+    assert np.allclose(r["per_axis"], 1.0, atol=0.1) and abs(r["nees_per_dof"] - 1.0) < 0.05
+    r4 = fm.step_nees(T_true, T_est, 4.0 * cov)
+    assert np.allclose(r4["per_axis"], 0.25, atol=0.03) and abs(r4["nees_per_dof"] - 0.25) < 0.02
+    with pytest.raises(ConfigError):
+        fm.step_nees(T_true[:3], T_est[:2], cov[:3])
