@@ -6,7 +6,9 @@ mesh scene and the stereo VO (``slam.vo``) runs on each. Drift is KITTI-style (`
 .kitti_drift``) over windows of 10-50 m inside each pass (up, back) and over both: per camera, and
 for the dual-camera estimate (both VO sources fused in the pose graph, no GNSS, no wheels). A second
 run blinds the front camera with sun glare for 20 % of the row (12 s of the up pass) and reports
-how much the dual estimate degrades.
+how much the dual estimate degrades. It also prints the per-keyframe-step errors of each camera,
+and how well the graph's sigmas for the VO steps fit their errors (``eval.metrics.step_nees`` over
+the graph's 0.5 s steps inside the passes: each camera alone and both).
 
     python bench/vo_row.py [--seed 0] [--out /tmp/vo_row] [--reuse] [--json out.json]
 
