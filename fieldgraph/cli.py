@@ -47,7 +47,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="initialization for .g2o input (default given)")
     o.add_argument("--lag", type=float, default=None, help="fixed_lag window in seconds (default 10)")
     o.add_argument("--keyframe-dt", type=float, default=None, help="keyframe period in seconds (default 0.5)")
-    o.add_argument("--config", type=Path, default=None, help="YAML config (see docs/config.md); flags override it")
+    o.add_argument("--config", type=Path, default=None, help="YAML config (docs/cli.md, \"Config file\"); flags override it")
     o.add_argument("--vo", choices=["auto", "file", "images"], default=None,
                    help="camera odometry: odometry/vo_*.tum (file), stereo VO on cameras/*/left|right (images), "
                         "or the files when present else the images (auto, the default)")
