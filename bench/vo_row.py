@@ -126,24 +126,26 @@ def _dual(odoms: list[Any], gt: Trajectory) -> tuple[Trajectory, Any]:
     return Trajectory(traj.stamps, np.einsum("ij,njk->nik", T_fix, traj.poses)), rep
 
 
-def graph_step_nees(odoms: list[Any], gt: Trajectory, passes: list[tuple[str, float, float]]) -> dict[str, Any]:
+def _step_nees(rep: Any, stamps: Any, gt: Trajectory, passes: list[tuple[str, float, float]]) -> dict[str, Any]:
+    """``eval.metrics.step_nees`` of a built graph's odometry steps inside the passes, and the sigmas' median."""
+    inside = [s for s in rep.steps if s.sources != ("motion",)
+              and any(a <= stamps[s.i] and stamps[s.i + 1] <= b for _, a, b in passes)]  # fmt: skip
+    G = gt.interpolate(stamps).poses
+    covs = np.array([s.cov for s in inside])
+    r = metrics.step_nees(np.array([se3.inv(G[s.i]) @ G[s.i + 1] for s in inside]), np.array([s.T_i_j for s in inside]), covs)
+    return {**r, "sigma_median": np.median(np.sqrt(np.einsum("nkk->nk", covs)), axis=0).tolist()}
+
+
+def graph_step_nees(odoms: list[Any], gt: Trajectory, passes: list[tuple[str, float, float]],
+                    dual_stamps: Any, dual_rep: Any) -> dict[str, Any]:
     """The graph's VO steps (0.5 s keyframe steps, base frame) against the truth inside the passes:
-    ``eval.metrics.step_nees`` per source (each camera alone, then both fused) and the errors' std."""
+    each camera alone (a graph of its own), then both (the dual graph already built: ``dual_*``)."""
     out: dict[str, Any] = {}
-    for label, sources in (("vo_front", ("vo_front",)), ("vo_rear", ("vo_rear",)), ("dual", ("vo_front", "vo_rear"))):
-        cfg = GraphConfig(sources=sources + ("motion", "prior"))
-        T0 = gt.interpolate([odoms[0].trajectory.stamps[0]]).poses[0]
-        pg, rep = build_graph(GraphInputs(odometry=odoms), cfg, T_world_base0=T0)
-        st = pg.stamps_array()
-        G = gt.interpolate(st).poses
-        inside = [s for s in rep.steps if s.sources != ("motion",)
-                  and any(a <= st[s.i] and st[s.i + 1] <= b for _, a, b in passes)]  # fmt: skip
-        T_true = np.array([se3.inv(G[s.i]) @ G[s.i + 1] for s in inside])
-        T_est = np.array([s.T_i_j for s in inside])
-        r = metrics.step_nees(T_true, T_est, np.array([s.cov for s in inside]))
-        xi = np.array([se3.log_se3(se3.inv(a) @ b) for a, b in zip(T_true, T_est)])
-        sig = np.sqrt(np.array([np.diag(s.cov) for s in inside]))
-        out[label] = {**r, "err_std": xi.std(axis=0).tolist(), "sigma_median": np.median(sig, axis=0).tolist()}
+    T0 = gt.interpolate([odoms[0].trajectory.stamps[0]]).poses[0]
+    for source in ("vo_front", "vo_rear"):
+        pg, rep = build_graph(GraphInputs(odometry=odoms), GraphConfig(sources=(source, "motion", "prior")), T_world_base0=T0)
+        out[source] = _step_nees(rep, pg.stamps_array(), gt, passes)
+    out["dual"] = _step_nees(dual_rep, dual_stamps, gt, passes)
     return out
 
 
@@ -175,7 +177,7 @@ def run_case(out: Path, seed: int, blind_front: bool, reuse: bool = False, confi
             "keyframe_steps": {name: keyframe_step_errors(v, gt, run.rig.cameras[v.camera].T_base_cam, a, b)
                                for name, a, b in passes},
         }
-    res["graph_nees"] = graph_step_nees(odoms, gt, passes)
+    res["graph_nees"] = graph_step_nees(odoms, gt, passes, dual.stamps, rep)
     res["dual"] = {name: _drift(dual, gt, a, b) for name, a, b in passes}
     res["dual"]["both"] = _drift(dual, gt, passes[0][1], passes[1][2])
     return res

@@ -563,7 +563,8 @@ def step_nees(T_true: npt.ArrayLike, T_est: npt.ArrayLike, cov: npt.ArrayLike) -
     trans (m)]`` (GTSAM's order and convention). Returns ``per_axis`` (6,): the mean of
     ``xi_k^2 / cov_kk`` per component, and ``nees_per_dof``: the mean of ``xi^T cov^-1 xi / 6``; both
     are 1 for covariances that fit, below 1 for pessimistic ones (a tenth: sigmas three times too
-    large), above for optimistic ones. ``n``: N."""
+    large), above for optimistic ones. ``err_std`` (6,): the errors' standard deviation per
+    component (rad, m). ``n``: N."""
     A, B, C = (np.asarray(x, dtype=np.float64) for x in (T_true, T_est, cov))
     n = len(A)
     if A.shape != (n, 4, 4) or B.shape != (n, 4, 4) or C.shape != (n, 6, 6) or n == 0:
@@ -573,7 +574,8 @@ def step_nees(T_true: npt.ArrayLike, T_est: npt.ArrayLike, cov: npt.ArrayLike) -
     if not (var > 0).all():
         raise ConfigError("step_nees: every covariance needs a positive diagonal")
     full = np.einsum("ni,ni->n", xi, np.linalg.solve(C, xi[:, :, None])[:, :, 0])
-    return {"per_axis": (xi**2 / var).mean(axis=0).tolist(), "nees_per_dof": float(full.mean() / 6.0), "n": n}
+    return {"per_axis": (xi**2 / var).mean(axis=0).tolist(), "nees_per_dof": float(full.mean() / 6.0),
+            "err_std": xi.std(axis=0).tolist(), "n": n}
 
 
 # --- one-call evaluation --------------------------------------------------------------------------

@@ -483,6 +483,7 @@ def test_step_nees_is_one_for_fitting_covariances_and_scales_with_them() -> None
     T_est = np.array([t @ se3.exp_se3(x) for t, x in zip(T_true, xi)])
     r = fm.step_nees(T_true, T_est, cov)
     assert r["n"] == n
+    assert np.allclose(r["err_std"], np.sqrt(np.diag(L @ L.T)), rtol=0.1)
     assert np.allclose(r["per_axis"], 1.0, atol=0.1) and abs(r["nees_per_dof"] - 1.0) < 0.05
     r4 = fm.step_nees(T_true, T_est, 4.0 * cov)
     assert np.allclose(r4["per_axis"], 0.25, atol=0.03) and abs(r4["nees_per_dof"] - 0.25) < 0.02
