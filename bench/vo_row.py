@@ -43,6 +43,7 @@ from slam.vo import VoConfig  # noqa: E402
 ROW_M = 60.0
 LENGTHS = (10.0, 20.0, 30.0, 40.0, 50.0)
 BLIND_FRACTION = 0.2
+OLD_VO_COV_INFLATION = 3.0  # GraphConfig.vo_cov_inflation until stop 15, the NEES table's baseline
 
 
 def _setup(blind_front: bool) -> tuple[BlockConfig, SimConfig]:
@@ -146,6 +147,11 @@ def graph_step_nees(odoms: list[Any], gt: Trajectory, passes: list[tuple[str, fl
         pg, rep = build_graph(GraphInputs(odometry=odoms), GraphConfig(sources=(source, "motion", "prior")), T_world_base0=T0)
         out[source] = _step_nees(rep, pg.stamps_array(), gt, passes)
     out["dual"] = _step_nees(dual_rep, dual_stamps, gt, passes)
+    # the baseline: the factor as it was until stop 15
+    for label, sources in (("vo_front", ("vo_front",)), ("vo_rear", ("vo_rear",)), ("dual", ("vo_front", "vo_rear"))):
+        cfg = GraphConfig(sources=sources + ("motion", "prior"), vo_cov_inflation=OLD_VO_COV_INFLATION)
+        pg, rep = build_graph(GraphInputs(odometry=odoms), cfg, T_world_base0=T0)
+        out[label]["old_factor"] = _step_nees(rep, pg.stamps_array(), gt, passes)
     return out
 
 
@@ -246,6 +252,10 @@ def main() -> int:
               f"{' '.join(f'{x:.4f}' for x in np.degrees(sg[:3])):<23}{' '.join(f'{x:.2f}' for x in 1e3 * e[3:]):<20}"
               f"{' '.join(f'{x:.2f}' for x in 1e3 * sg[3:]):<17}{' '.join(f'{x:.2f}' for x in g['per_axis']):<33}"
               f"{g['nees_per_dof']:>8.2f}")
+    for label, g in gn.items():
+        o = g["old_factor"]
+        print(f"  baseline, vo_cov_inflation {OLD_VO_COV_INFLATION}: {label:<9} NEES per axis "
+              f"{' '.join(f'{x:.3f}' for x in o['per_axis'])}, per dof {o['nees_per_dof']:.3f}")
     for label, other in compare.items():
         print(f"\n{label}, same images:")
         for cam, c in other["cameras"].items():
