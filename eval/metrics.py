@@ -536,17 +536,24 @@ def kitti_drift(
 
 
 def straight_pass(traj: Trajectory, direction: npt.ArrayLike, max_angle_deg: float = 2.6) -> tuple[int, int]:
-    """``(start, stop)`` (stop exclusive) of the longest run of consecutive poses whose body x axis
-    lies within ``max_angle_deg`` of ``direction`` (3,): one straight drive along a row.
+    """``(start, stop)`` (stop exclusive) of the longest run of consecutive poses whose heading (the
+    body x axis in the world's horizontal plane) lies within ``max_angle_deg`` of ``direction`` (3,,
+    its horizontal part): one straight drive along a row.
 
     The longest run, not the first to the last such pose: a headland turn swings through the row's
     heading on its way round, and that window took in 6 m of the turn on the rendered row
-    (docs/vo.md, stop 14). Raises ConfigError when no pose qualifies."""
+    (docs/vo.md, stop 14). The heading, not the 3D axis: on a row that climbs, the body pitches, and
+    a 3D angle cut seed 2's 62 m passes of ``bench/vo_row.py`` to 36 m where the slope passed 2.6
+    deg. Raises ConfigError when ``direction`` is vertical or no pose qualifies."""
     _check_nonempty(traj, "straight_pass")
     d = np.asarray(direction, dtype=np.float64).reshape(3)
-    if not np.linalg.norm(d) > 0 or not 0 < max_angle_deg < 180:
-        raise ConfigError(f"straight_pass: need a non-zero direction and 0 < max_angle_deg < 180, got {d}, {max_angle_deg}")
-    heading = traj.poses[:, :3, 0] @ (d / np.linalg.norm(d))
+    n_h = float(np.linalg.norm(d[:2]))
+    if not n_h > 1e-9 * float(np.linalg.norm(d)) or not 0 < max_angle_deg < 180:  # a zero d fails too
+        raise ConfigError(
+            f"straight_pass: need a direction with a horizontal part and 0 < max_angle_deg < 180, got {d}, {max_angle_deg}"
+        )
+    x_h = traj.poses[:, :2, 0]  # a body x axis straight up has no heading: cos 0, never within
+    heading = (x_h @ (d[:2] / n_h)) / np.maximum(np.linalg.norm(x_h, axis=1), 1e-12)
     edges = np.diff(np.r_[0, (heading > np.cos(np.radians(max_angle_deg))).astype(np.int8), 0])
     starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
     if len(starts) == 0:

@@ -470,6 +470,26 @@ def test_straight_pass_is_the_longest_straight_run_not_first_to_last() -> None:
         fm.straight_pass(traj, [0.0, 0.0, 0.0], 2.6)
 
 
+def test_straight_pass_is_the_heading_not_the_pitch() -> None:
+    """A straight drive along +x over ground whose slope swings between -5 and +5 deg (the body
+    pitches with it), heading 1 deg off the row: one pass, end to end. The 3D angle between the body
+    x axis and the row would cut it wherever the slope passes 2.6 deg."""
+    n = 300
+    pitch = np.radians(5.0 * np.sin(np.linspace(0.0, 3.0 * np.pi, n)))
+    yaw = np.radians(1.0)
+    poses = np.repeat(np.eye(4)[None], n, axis=0)
+    for k in range(n):
+        cp, sp = np.cos(pitch[k]), np.sin(pitch[k])
+        Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+        Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        poses[k, :3, :3] = Rz @ Ry
+    traj = Trajectory(np.arange(n, dtype=float), poses)
+    assert np.degrees(np.arccos(poses[:, 0, 0].min())) > 5.0  # the 3D angle to +x passes 2.6 deg
+    assert fm.straight_pass(traj, [1.0, 0.0, 0.3], 2.6) == (0, n)
+    with pytest.raises(ConfigError):  # the heading still counts: 1 deg off is outside 0.5 deg
+        fm.straight_pass(traj, [1.0, 0.0, 0.0], 0.5)
+
+
 def test_step_nees_is_one_for_fitting_covariances_and_scales_with_them() -> None:
     """Errors drawn from the covariance itself give 1 per axis and per dof; sigmas twice as large give 1/4."""
     rng = np.random.default_rng(4)
