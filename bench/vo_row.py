@@ -10,7 +10,8 @@ how much the dual estimate degrades. It also prints the per-keyframe-step errors
 and how well the graph's sigmas for the VO steps fit their errors (``eval.metrics.step_nees`` over
 the graph's 0.5 s steps inside the passes: each camera alone and both).
 
-    python bench/vo_row.py [--seed 0] [--out /tmp/vo_row] [--reuse] [--json out.json]
+    python bench/vo_row.py [--seed 0] [--out /tmp/vo_row] [--reuse] [--json out.json] [--vo-config JSON]
+                           [--supersample K]
 
 ``--reuse`` keeps run folders already rendered under ``--out`` (same seed) and only reruns the VO:
 rendering the two runs takes ~15-30 min on 2 cores, the VO ~30 s.
@@ -34,7 +35,7 @@ from eval.render_run import RenderConfig  # noqa: E402
 from eval.simulate import BlackoutConfig, SimConfig, TagSimConfig, simulate_run  # noqa: E402
 from eval.world import BlockConfig  # noqa: E402
 from fieldgraph import image_vo  # noqa: E402
-from slam import se3  # noqa: E402
+from slam import dataconf, se3  # noqa: E402
 from slam.build import GraphConfig, GraphInputs, build_graph  # noqa: E402
 from slam.datasets import RunFolder  # noqa: E402
 from slam.trajectory import Trajectory  # noqa: E402
@@ -46,12 +47,12 @@ BLIND_FRACTION = 0.2
 OLD_VO_COV_INFLATION = 3.0  # GraphConfig.vo_cov_inflation until stop 15, the NEES table's baseline
 
 
-def _setup(blind_front: bool) -> tuple[BlockConfig, SimConfig]:
+def _setup(blind_front: bool, supersample: int = 1) -> tuple[BlockConfig, SimConfig]:
     block = BlockConfig(n_rows=2, row_length_m=ROW_M, net_rows=None, qr_rows=())
     # Front camera blinded for 20 % of the row (12 s at 1 m/s), centred in the up pass.
     blackout = BlackoutConfig(front_s=BLIND_FRACTION * ROW_M if blind_front else 0.0, rear_s=0.0, corridor=0)
     sim = SimConfig(tags=TagSimConfig(stops=False, render=False), blackout=blackout,
-                    render=RenderConfig(rate_hz=10.0, cameras=("cam_front", "cam_rear")))
+                    render=RenderConfig(rate_hz=10.0, cameras=("cam_front", "cam_rear"), supersample=supersample))
     return block, sim
 
 
@@ -155,9 +156,10 @@ def graph_step_nees(odoms: list[Any], gt: Trajectory, passes: list[tuple[str, fl
     return out
 
 
-def run_case(out: Path, seed: int, blind_front: bool, reuse: bool = False, config: VoConfig | None = None) -> dict[str, Any]:
-    block, sim = _setup(blind_front)
-    run_dir = out / ("blind_front" if blind_front else "clear")
+def run_case(out: Path, seed: int, blind_front: bool, reuse: bool = False, config: VoConfig | None = None,
+             supersample: int = 1) -> dict[str, Any]:
+    block, sim = _setup(blind_front, supersample)
+    run_dir = out / (("blind_front" if blind_front else "clear") + (f"_ss{supersample}" if supersample > 1 else ""))
     t0 = time.perf_counter()
     done = run_dir / "sim.json"
     reused = reuse and done.is_file() and json.loads(done.read_text()).get("seed") == seed
@@ -196,20 +198,33 @@ def main() -> int:
     ap.add_argument("--reuse", action="store_true", help="keep run folders already rendered under --out")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--no-blind", action="store_true", help="skip the run with the front camera blinded (its render)")
+    ap.add_argument("--vo-config", default=None, metavar="JSON",
+                    help="VoConfig fields for the main runs, as JSON (a partial section keeps the other defaults), "
+                         "e.g. '{\"photo\": {\"interpolation\": \"cubic\"}}'")
+    ap.add_argument("--supersample", type=int, default=1, metavar="K",
+                    help="render K x K rays per pixel (RenderConfig.supersample; K^2 times the render), into "
+                         "clear_ssK / blind_front_ssK under --out")
     ap.add_argument("--no-compare", action="store_true",
                     help="skip the comparison runs on the same images: PnP only (photometric False), and one KLT "
                          "window for every motion (klt_window_contracting_px None)")
     args = ap.parse_args()
-    clear = run_case(args.out, args.seed, blind_front=False, reuse=args.reuse)
-    blind = None if args.no_blind else run_case(args.out, args.seed, blind_front=True, reuse=args.reuse)
+    vo_config = dataconf.from_dict(VoConfig, json.loads(args.vo_config), where="--vo-config") if args.vo_config else None
+    ss = args.supersample
+    clear = run_case(args.out, args.seed, blind_front=False, reuse=args.reuse, config=vo_config, supersample=ss)
+    blind = None if args.no_blind else run_case(args.out, args.seed, blind_front=True, reuse=args.reuse,
+                                                config=vo_config, supersample=ss)
     compare = {} if args.no_compare else {
         "PnP only, no photometric refinement (photometric False)": run_case(
-            args.out, args.seed, blind_front=False, reuse=True, config=VoConfig(photometric=False)),
+            args.out, args.seed, blind_front=False, reuse=True, config=VoConfig(photometric=False), supersample=ss),
         "PnP only and one KLT window for every motion (klt_window_contracting_px None)": run_case(
             args.out, args.seed, blind_front=False, reuse=True,
-            config=VoConfig(photometric=False, klt_window_contracting_px=None)),
+            config=VoConfig(photometric=False, klt_window_contracting_px=None), supersample=ss),
     }  # fmt: skip
     print(f"Stereo VO on a rendered {ROW_M:.0f} m row, up and back, 640x480 at 10 Hz, seed {args.seed}")
+    if args.vo_config:
+        print(f"VoConfig from --vo-config: {args.vo_config}")
+    if ss > 1:
+        print(f"rendered with {ss}x{ss} rays per pixel (--supersample {ss})")
     rendered = "reused" if clear["render_s"] != clear["render_s"] else f"{clear['render_s']:.0f} s"
     print(f"render {rendered}, VO {clear['vo_s']:.0f} s (2 cameras, 2 processes)\n")
     print(f"{'estimate':<22}{'pass':<7}{'drift %':>9}{'deg/m':>9}{'target':>22}")

@@ -77,6 +77,9 @@ class PhotoConfig:
     """The same for the coarser pyramid levels (rad or m), which only bring the pose into the full
     level's basin: on the rendered row 1e-4 and 1e-3 gave the same drift to four digits as 1e-6, with
     a fifth to a quarter less alignment time (docs/vo.md)."""
+    interpolation: Literal["linear", "cubic"] = "linear"
+    """How the target image and its gradients are sampled at the carried pixels: bilinear or bicubic
+    (OpenCV's ``remap``)."""
 
     def __post_init__(self) -> None:
         positive = {"n_pixels": self.n_pixels, "cell_px": self.cell_px, "per_cell": self.per_cell,
@@ -88,6 +91,8 @@ class PhotoConfig:
                 raise ConfigError(f"PhotoConfig.{name}: must be > 0, got {value}")
         if self.max_disparity_px % 16:
             raise ConfigError(f"PhotoConfig.max_disparity_px: must be a multiple of 16, got {self.max_disparity_px}")
+        if self.interpolation not in ("linear", "cubic"):
+            raise ConfigError(f"PhotoConfig.interpolation: must be linear|cubic, got {self.interpolation!r}")
         if self.dense_matcher not in ("bm", "sgbm"):
             raise ConfigError(f"PhotoConfig.dense_matcher: must be bm|sgbm, got {self.dense_matcher!r}")
         if self.block_px % 2 == 0 or self.block_px < (5 if self.dense_matcher == "bm" else 1):
@@ -215,11 +220,15 @@ def _project(
     return p, zs, u, v, inside
 
 
-def _sample(img: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF) -> NDArrayF:
-    """Bilinear grey levels of ``img`` at (u, v) (N,) each."""
+_INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
+
+
+def _sample(img: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF, interpolation: str = "linear") -> NDArrayF:
+    """Grey levels of ``img`` at (u, v) (N,) each, bilinear or bicubic (``PhotoConfig.interpolation``)."""
     mu = u.astype(np.float32).reshape(-1, 1)
     mv = v.astype(np.float32).reshape(-1, 1)
-    return np.asarray(cv2.remap(img, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), np.float64).reshape(-1)
+    out = cv2.remap(img, mu, mv, _INTERPOLATION[interpolation], borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(out, np.float64).reshape(-1)
 
 
 def align(
@@ -247,7 +256,8 @@ def align(
         s = 0.5**level
         img_c = pyr_c[level]
         fx, fy, cx, cy = K[0, 0] * s, K[1, 1] * s, K[0, 2] * s, K[1, 2] * s
-        ref = template.values if level == 0 else _sample(pyr_t[level], template.uv[:, 0] * s, template.uv[:, 1] * s)
+        uv_s = template.uv * s
+        ref = template.values if level == 0 else _sample(pyr_t[level], uv_s[:, 0], uv_s[:, 1], c.interpolation)
         gx_img, gy_img = _gradients(img_c)
         for _ in range(c.iterations):
             p, zs, u, v, inside = _project(X, T, fx, fy, cx, cy, img_c.shape)
@@ -255,9 +265,9 @@ def align(
             if n_used < c.min_pixels:
                 return None
             pi, ui, vi, zi = p[inside], u[inside], v[inside], zs[inside]
-            r = _sample(img_c, ui, vi) - ref[inside] - bias
+            r = _sample(img_c, ui, vi, c.interpolation) - ref[inside] - bias
             wts = huber_weights(r, c.huber)
-            gx, gy = _sample(gx_img, ui, vi), _sample(gy_img, ui, vi)
+            gx, gy = _sample(gx_img, ui, vi, c.interpolation), _sample(gy_img, ui, vi, c.interpolation)
             # d(grey)/d(point in the target camera), then the point's motion under Exp(xi): dp = w x p + dv.
             dI_dp = np.column_stack([gx * fx / zi, gy * fy / zi, -(gx * fx * pi[:, 0] + gy * fy * pi[:, 1]) / zi**2])
             J = np.column_stack([np.cross(pi, dI_dp), dI_dp, -np.ones(n_used)])
@@ -287,5 +297,5 @@ def _cost(template: Template, target: npt.NDArray[np.float32], K: NDArrayF, T: N
     _, _, u, v, inside = _project(template.points, T, K[0, 0], K[1, 1], K[0, 2], K[1, 2], target.shape)
     if int(inside.sum()) < config.min_pixels:
         return float("inf")
-    r = _sample(target, u[inside], v[inside]) - template.values[inside]
+    r = _sample(target, u[inside], v[inside], config.interpolation) - template.values[inside]
     return _huber_mean(r - float(np.median(r)), config.huber)

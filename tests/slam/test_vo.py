@@ -311,11 +311,12 @@ def _blurred(scene: PlaneScene, T: NDArrayF) -> tuple[npt.NDArray[np.uint8], npt
     return np.asarray(cv2.GaussianBlur(left, (0, 0), 0.7), np.uint8), np.asarray(cv2.GaussianBlur(right, (0, 0), 0.7), np.uint8)
 
 
-def test_align_recovers_the_motion(scene: PlaneScene) -> None:
+@pytest.mark.parametrize("interpolation", ["linear", "cubic"])
+def test_align_recovers_the_motion(scene: PlaneScene, interpolation: str) -> None:
     """The nearer view's template (0.4 m closer to the wall) aligned into the farther view from a guess
     0.3 deg / 3 cm off lands near the truth (measured 0.044 deg, 4.9 mm, the same from the truth
-    itself: the template's dense-stereo depth, 0.7 % off, sets it)."""
-    c = PhotoConfig()
+    itself: the template's dense-stereo depth, 0.7 % off, sets it), with either way of sampling the target."""
+    c = PhotoConfig(interpolation=interpolation)  # type: ignore[arg-type]
     K = CAMERA.left.K
     T0, T1 = _along_z(1), _along_z(5)
     left1, right1 = _blurred(scene, T1)
@@ -424,7 +425,8 @@ def test_refinement_needs_only_the_aligned_template(scene: PlaneScene, direction
 
 def test_photo_config_validation() -> None:
     for bad in ({"max_disparity_px": 50}, {"dense_matcher": "census"}, {"block_px": 4}, {"block_px": 3},
-                {"smooth_window_px": 4}, {"n_pixels": 0}, {"min_disparity_px": 0.0}, {"coarse_min_step": 0.0}):  # fmt: skip
+                {"smooth_window_px": 4}, {"n_pixels": 0}, {"min_disparity_px": 0.0}, {"coarse_min_step": 0.0},
+                {"interpolation": "nearest"}):  # fmt: skip
         with pytest.raises(ConfigError):
             PhotoConfig(**bad)  # type: ignore[arg-type]
     PhotoConfig(dense_matcher="sgbm", block_px=3)
