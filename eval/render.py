@@ -191,6 +191,13 @@ def _pixel_dirs(width: int, height: int, fx: float, fy: float, cx: float, cy: fl
     return d.astype(np.float32)
 
 
+def _supersampled(camera: CameraModel, k: int) -> CameraModel:
+    """``camera`` with k x k pixels per pixel (pixel-centre convention: ``c' = (c + 0.5) k - 0.5``),
+    so that the mean of each k x k block is the original pixel."""
+    return CameraModel(camera.width * k, camera.height * k, camera.fx * k, camera.fy * k, (camera.cx + 0.5) * k - 0.5,
+                       (camera.cy + 0.5) * k - 0.5, camera.distortion)
+
+
 @functools.lru_cache(maxsize=8)
 def _vignette_cached(height: int, width: int, strength: float) -> NDArrayF32:
     """(H,W) vignetting factor (``eval.tag_render._vignette``), read-only, per image size."""
@@ -334,7 +341,7 @@ class Renderer:
     # --- the image -----------------------------------------------------------------------------------
     def render(self, camera: CameraModel, T_world_cam: NDArrayF, *, gray: bool = False, noise: bool = False,
                rng: np.random.Generator | None = None, exposure: float | None = None, auto_exposure: bool = False,
-               glare: bool = False, motion_T_world_cam: NDArrayF | None = None) -> View:
+               glare: bool = False, motion_T_world_cam: NDArrayF | None = None, supersample: int = 1) -> View:
         """Render ``camera`` (rectified: zero distortion) at ``T_world_cam`` (4,4).
 
         ``gray``: one luminance channel (a monochrome sensor) instead of RGB. ``noise``: shot and read
@@ -342,7 +349,12 @@ class Renderer:
         ``auto_exposure``: gain that brings the mean linear signal to 0.25 (clamped to 1/8..8 times
         the default). ``glare``: the camera is blinded by the sun (see :func:`apply_glare`).
         ``motion_T_world_cam`` (M,4,4): poses over the exposure; the image is the mean of the M
-        renders (motion blur) and depth and ids come from pose ``M // 2``.
+        renders (motion blur) and depth and ids come from pose ``M // 2``. ``supersample`` k: k x k
+        rays per pixel, their linear radiance averaged (a box filter over the pixel, as a sensor
+        integrates it; one ray per pixel aliases leaf edges and texels); exposure, vignetting, glare
+        and noise act on the averaged image. Depth and ids then come from the sub-pixel ray at
+        ``(k // 2, k // 2)`` of each pixel's k x k grid (its centre for odd k, 0.25 px right and down
+        of it for k = 2). Costs k^2 times the ray casting and shading.
 
         A gray image is shaded in one channel (every colour of the scene replaced by its Rec. 601
         luminance; shading is linear in them, so this is the luminance of the RGB render up to float
@@ -354,20 +366,31 @@ class Renderer:
             raise ConfigError("render: noise=True needs an rng")
         poses = [np.asarray(T_world_cam, dtype=np.float64)] if motion_T_world_cam is None else list(
             np.asarray(motion_T_world_cam, dtype=np.float64).reshape(-1, 4, 4))
+        if not (isinstance(supersample, (int, np.integer)) and 1 <= supersample <= 8):
+            raise ConfigError(f"render: supersample must be an integer in 1..8, got {supersample!r}")
         mid = len(poses) // 2
         h, w = camera.height, camera.width
+        ss = int(supersample)
+        cast_camera = camera if ss == 1 else _supersampled(camera, ss)
         weights = (_GRAY_MEAN_W if auto_exposure else _GRAY_W) if gray else None
         radiance: NDArrayF32 | None = None
         depth = mat = obj = None
         for k, T in enumerate(poses):
-            hits = self.cast(camera, T)
-            rad, m, o = self._shade(camera, hits, weights)
+            hits = self.cast(cast_camera, T)
+            rad, m, o = self._shade(cast_camera, hits, weights)
+            if ss > 1:  # the k x k rays of each pixel: mean radiance; depth and ids of ray (k//2, k//2)
+                rad = rad.reshape(h, ss, w, ss, -1).mean(axis=(1, 3), dtype=np.float32).reshape(h * w, -1)
+                pick = (slice(None), ss // 2, slice(None), ss // 2)
+                t_hit = hits.t.reshape(h, ss, w, ss)[pick].reshape(-1)
+                m, o = m.reshape(h, ss, w, ss)[pick].reshape(-1), o.reshape(h, ss, w, ss)[pick].reshape(-1)
+            else:
+                t_hit = hits.t
             if radiance is None:
                 radiance = rad
             else:
                 radiance += rad
             if k == mid:
-                depth = np.where(np.isfinite(hits.t), hits.t, np.float32(0.0)).reshape(h, w)
+                depth = np.where(np.isfinite(t_hit), t_hit, np.float32(0.0)).reshape(h, w)
                 mat, obj = m.reshape(h, w), o.reshape(h, w)
         assert radiance is not None and depth is not None and mat is not None and obj is not None
         if len(poses) > 1:

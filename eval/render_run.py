@@ -67,6 +67,10 @@ class RenderConfig:
     """Exposure time for motion blur, seconds (centred on the frame stamp)."""
     blur_samples: int = 3
     """Renders averaged per image with motion blur."""
+    supersample: int = 1
+    """Rays per pixel along each axis for the stereo cameras (2: 2x2 rays, their radiance averaged):
+    anti-aliasing as a sensor's pixel integrates the light; 1 ray per pixel aliases leaf edges and
+    texels. Costs supersample^2 times the render. The side camera's RGB-D frames keep 1 ray."""
     stereo_color: bool = False
     """Stereo images in RGB; default gray (one luminance channel, as KITTI / EuRoC)."""
     png_compression: int = 1
@@ -88,6 +92,8 @@ class RenderConfig:
             raise ConfigError(f"render: resolution_scale must be in [0.05, 4], got {self.resolution_scale}")
         if self.lighting not in ("sunny", "overcast"):
             raise ConfigError(f"render: lighting must be sunny|overcast, got {self.lighting!r}")
+        if not (isinstance(self.supersample, int) and 1 <= self.supersample <= 8):
+            raise ConfigError(f"render: supersample must be an integer in 1..8, got {self.supersample!r}")
         if not 0 <= self.png_compression <= 9:
             raise ConfigError(f"render: png_compression must be in 0..9, got {self.png_compression}")
         if self.n_workers < 1 or self.blur_samples < 1 or not self.exposure_s >= 0:
@@ -189,7 +195,7 @@ def _render_chunk(frames: list[int]) -> int:
                 _write_png(d / "object" / f"{ns}.png", encode_object_ids(view.object_id), png)
             else:
                 left, right = render_stereo(_RENDERER, (job.models[name], job.baselines[name]), T,
-                                            gray=not cfg.stereo_color, **kw)
+                                            gray=not cfg.stereo_color, supersample=cfg.supersample, **kw)
                 for side, view in (("left", left), ("right", right)):
                     img = view.image if view.image.ndim == 2 else cv2.cvtColor(view.image, cv2.COLOR_RGB2BGR)
                     _write_png(d / side / f"{ns}.png", img, png)
@@ -344,6 +350,8 @@ def _cache_key(job: _Job) -> str:
     cfg = asdict(job.config)
     cfg.pop("n_workers")
     cfg.pop("cache_dir")
+    if cfg["supersample"] == 1:  # the default leaves the keys of earlier renders as they were
+        cfg.pop("supersample")
     h.update(json.dumps(cfg, sort_keys=True, default=str).encode())
     h.update(str(job.seed).encode())
     h.update(job.stamps.tobytes())

@@ -17,6 +17,7 @@ from eval.simulate import SimConfig, build_rig
 from eval.world import BlockConfig, TerrainConfig, World, build_world, plan_path
 from slam import se3
 from slam.camera import CameraModel
+from slam.errors import ConfigError
 from slam.trajectory import Trajectory
 
 CAM = CameraModel(640, 480, 350.0, 350.0, 320.0, 240.0)
@@ -122,6 +123,30 @@ def test_corridor_view_has_corners_everywhere_and_glare_kills_them(world: World,
     sobel = np.abs(cv2.Sobel(glare.image, cv2.CV_32F, 1, 0)).mean()
     normal = renderer.render(CAM, T, gray=True).image
     assert sobel < 0.5 * np.abs(cv2.Sobel(normal, cv2.CV_32F, 1, 0)).mean()
+
+
+def test_supersampling_averages_the_pixel_and_keeps_the_geometry(world: World, renderer: Renderer) -> None:
+    """k x k rays per pixel converge on the pixel's mean: the 2x2 image lies much nearer a 4x4 one
+    than the one-ray image does (measured 1.9 against 4.3 grey levels), at the same brightness; and
+    the depth is that of the sub-pixel ray (0.25 px right and down of the centre for k = 2)."""
+    T = _corridor_pose(world, 5.0)
+    a, b, ref = (renderer.render(CAM, T, gray=True, supersample=k).image.astype(float) for k in (1, 2, 4))
+    assert abs(a.mean() - ref.mean()) < 1.0 and abs(b.mean() - ref.mean()) < 1.0
+    assert np.abs(b - ref).mean() < 0.6 * np.abs(a - ref).mean()
+    # the flat-ground depth of test_depth_of_the_flat_ground_is_metric_z, at the sub-pixel row
+    R_block_cam = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    T_flat = renderer.scene.T_world_block @ se3.make_T(R_block_cam, [-3.0, -1.5, 0.65])
+    view = renderer.render(CAM, T_flat, supersample=2)
+    for v in (300, 360, 420):
+        row = view.depth[v, 250:390]
+        ground = np.isin(view.material_id[v, 250:390], [MAT["grass"], MAT["gravel"]])
+        assert ground.sum() > 50
+        np.testing.assert_allclose(row[ground], 0.65 * CAM.fy / (v + 0.25 - CAM.cy), atol=1e-3)
+    for bad in (0, 9, 1.5):
+        with pytest.raises(ConfigError):
+            renderer.render(CAM, T, supersample=bad)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError):
+        RenderConfig(supersample=0)
 
 
 def test_rendering_is_deterministic(world: World, renderer: Renderer) -> None:
