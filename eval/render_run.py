@@ -40,7 +40,7 @@ logger = logging.getLogger(__name__)
 
 NDArrayF = npt.NDArray[np.float64]
 #: Bumped whenever rendering changes what a given input produces (invalidates the cache).
-RENDER_VERSION = "fieldgraph.render/5"
+RENDER_VERSION = "fieldgraph.render/6"
 CAMERAS = ("cam_front", "cam_rear", "cam_side")
 RenderProgress = Callable[[int, int], None]
 

@@ -521,7 +521,12 @@ def _uv_sphere(n_lon: int, n_lat: int) -> tuple[NDArrayF, NDArrayI]:
 def _noise_texture(rng: np.random.Generator, n: int, tile_m: float, min_wavelength_m: float, beta: float
                    ) -> list[NDArrayF32]:
     """Tileable power-law noise (amplitude ~ f^-beta between 1/tile and 1/min_wavelength) in [0, 1],
-    as mip levels n, n/2, ... 8: each level is the spectrum cropped (an exact periodic low-pass)."""
+    as mip levels n, n/2, ... 8: each level is the spectrum cropped (an exact periodic low-pass).
+
+    Texel k of an m-texel level holds the noise at the texel's centre, (k + 1/2) / m of the tile: the
+    renderer shows it over [k/m, (k+1)/m). Until render version 6 it held the value at the texel's
+    corner, k / m, so each level showed the texture shifted by half of its own texel, and a surface
+    seen at two distances (two mip levels) moved between the views (docs/render.md)."""
     f = np.fft.fftfreq(n) * n / tile_m  # cycles per metre
     fr = np.hypot(f[:, None], f[None, :])
     amp = np.where((fr > 0) & (fr <= 1.0 / min_wavelength_m), np.maximum(fr, 1e-9) ** -beta, 0.0)
@@ -533,7 +538,9 @@ def _noise_texture(rng: np.random.Generator, n: int, tile_m: float, min_waveleng
         # renderer's power-of-two texel indexing needs (|k| < m/2 gave m-1 and read past each tile)
         keep = np.fft.fftfreq(n) * n
         sel = (keep >= -(m // 2)) & (keep < m // 2)
-        s = spec[np.ix_(sel, sel)] * (m / n) ** 2
+        # a phase ramp of half a texel: the level's samples at the texel centres
+        half = np.exp(1j * np.pi * keep[sel] / m)
+        s = spec[np.ix_(sel, sel)] * (m / n) ** 2 * half[:, None] * half[None, :]
         img = np.real(np.fft.ifft2(s))
         levels.append(img)
         m //= 2

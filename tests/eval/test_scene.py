@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.scene import MAT, Scene, SceneConfig, build_scene
+from eval.scene import MAT, Scene, SceneConfig, _noise_texture, build_scene
 from eval.world import BlockConfig, build_world
 
 
@@ -64,6 +64,33 @@ def test_texture_mip_levels_are_powers_of_two(vineyard: Scene) -> None:
     n0 = vineyard.config.texture_px
     for name, levels in vineyard.textures.items():
         assert [lv.shape for lv in levels] == [(n0 >> k, n0 >> k) for k in range(len(levels))], name
+
+
+def test_texture_mip_levels_hold_the_texture_at_their_texel_centres() -> None:
+    # The renderer shows texel k of an m-texel level over [k/m, (k+1)/m) of the tile, so the texel
+    # must hold the texture at (k + 1/2) / m. Held at the corner k / m (render version 5), every
+    # level showed the texture shifted by half of its own texel, and a surface seen from two
+    # distances (two mip levels) moved between the views by up to half a pixel.
+    n = 128
+    levels = _noise_texture(np.random.default_rng(3), n, 1.0, 0.01, 0.9)
+    for lvl in (1, 2, 3):
+        got = levels[lvl].astype(np.float64)
+        unclipped = (got > 0.01) & (got < 0.99)
+        at_centre = np.sqrt(np.mean((got - _level0_at(levels[0], n >> lvl, 0.5))[unclipped] ** 2))
+        at_corner = np.sqrt(np.mean((got - _level0_at(levels[0], n >> lvl, 0.0))[unclipped] ** 2))
+        assert at_centre < 0.3 * at_corner, (lvl, at_centre, at_corner)
+
+
+def _level0_at(level0: np.ndarray, m: int, offset: float) -> np.ndarray:
+    """(m,m) ``level0`` (n,n) low-passed to an m-texel level's band, at that level's texel corners
+    + ``offset`` of its texels (level 0's sample j lies at its own texel centre, (j + 1/2) / n)."""
+    n = len(level0)
+    freq = np.fft.fftfreq(n) * n
+    band = np.abs(freq) < m // 2
+    low = np.fft.fft2(level0.astype(np.float64)) * band[:, None] * band[None, :]
+    x = (np.arange(m) + offset) / m - 0.5 / n
+    e = np.exp(2j * np.pi * np.outer(x, freq))
+    return np.asarray(np.real(e @ low @ e.T) / n**2)
 
 
 def test_plant_status_and_gaps_shape_the_leaf_walls(small_world, vineyard: Scene) -> None:  # type: ignore[no-untyped-def]
