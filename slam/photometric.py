@@ -2,7 +2,7 @@
 
 The keyframe-to-keyframe refinement of :mod:`slam.vo`. A *template* is a keyframe's (blurred) left
 image with a few thousand high-gradient pixels whose depth comes from dense stereo (OpenCV's
-block matcher by default) and whose disparity is smooth around them (no depth edge inside the window:
+block matcher by default) and whose disparity is known and smooth around them (no depth edge inside the window:
 foliage against the far background is most of a vineyard image, and a pixel on such an edge mixes
 two surfaces that move differently). :func:`align` finds the pose that carries the template's
 pixels onto the same grey levels in a target image: Gauss-Newton on the Huber-weighted photometric
@@ -53,6 +53,12 @@ class PhotoConfig:
     """Disparity range allowed in that window: this many px, or ``smooth_max_range_rel`` of the disparity if larger."""
     smooth_max_range_rel: float = 0.05
     """Disparity range allowed in that window, as a fraction of the pixel's disparity."""
+    smooth_unknown_is_edge: bool = True
+    """A pixel of that window without a disparity (sky, no texture, nearer than the search range
+    reaches, farther than ``min_disparity_px``) makes the window a depth edge, and the pixel is not
+    used. False: only the window's pixels with a disparity count (until stop 17), so a leaf's edge
+    against the sky passed, and the sky beside it with the leaf's disparity (the block matcher
+    fattens a foreground): their grey levels mix a background that does not move with them."""
     min_disparity_px: float = 0.25
     """Smallest disparity of a template pixel (px): the farthest depth is fx * b / this. Far pixels
     pin the rotation (translation hardly moves them)."""
@@ -152,8 +158,8 @@ def make_template(left: Image, right: Image, K: NDArrayF, baseline_m: float, con
     """The template of a rectified pair (H,W uint8 each, already blurred as the tracker sees them).
 
     Pixels: gradient at least ``min_gradient``, a disparity of at least ``min_disparity_px`` that is smooth over
-    ``smooth_window_px``, at most ``per_cell`` per cell, the ``n_pixels`` strongest. None when fewer
-    than ``min_pixels`` qualify."""
+    ``smooth_window_px`` (and known all over it: ``smooth_unknown_is_edge``), at most ``per_cell`` per
+    cell, the ``n_pixels`` strongest. None when fewer than ``min_pixels`` qualify."""
     c = config
     disp = dense_disparity(left, right, c)
     h, w = left.shape
@@ -163,7 +169,7 @@ def make_template(left: Image, right: Image, K: NDArrayF, baseline_m: float, con
     if c.smooth_window_px:
         kernel = np.ones((c.smooth_window_px, c.smooth_window_px), np.uint8)
         hi = cv2.dilate(np.where(valid, disp, 0.0).astype(np.float32), kernel)
-        lo = cv2.erode(np.where(valid, disp, 1e6).astype(np.float32), kernel)
+        lo = cv2.erode(np.where(valid, disp, 0.0 if c.smooth_unknown_is_edge else 1e6).astype(np.float32), kernel)
         valid &= (hi - lo) < np.maximum(c.smooth_max_range_px, c.smooth_max_range_rel * disp)
     img = left.astype(np.float32)
     gx, gy = _gradients(img)

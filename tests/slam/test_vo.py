@@ -314,8 +314,9 @@ def _blurred(scene: PlaneScene, T: NDArrayF) -> tuple[npt.NDArray[np.uint8], npt
 @pytest.mark.parametrize("interpolation", ["linear", "cubic"])
 def test_align_recovers_the_motion(scene: PlaneScene, interpolation: str) -> None:
     """The nearer view's template (0.4 m closer to the wall) aligned into the farther view from a guess
-    0.3 deg / 3 cm off lands near the truth (measured 0.044 deg, 4.9 mm, the same from the truth
-    itself: the template's dense-stereo depth, 0.7 % off, sets it), with either way of sampling the target."""
+    0.3 deg / 3 cm off lands near the truth (measured 0.046 deg, 5.1 mm; 0.044 deg, 4.9 mm before stop
+    17's ``smooth_unknown_is_edge``; the same from the truth itself: the template's dense-stereo
+    depth, 0.7 % off, sets it), with either way of sampling the target."""
     c = PhotoConfig(interpolation=interpolation)  # type: ignore[arg-type]
     K = CAMERA.left.K
     T0, T1 = _along_z(1), _along_z(5)
@@ -340,8 +341,9 @@ def test_align_recovers_the_motion(scene: PlaneScene, interpolation: str) -> Non
 def test_template_avoids_depth_edges() -> None:
     """A textured square (disparity 24 px) in front of a textured background (8 px). Block matching
     fattens the square by about half a block, so pixels just outside its border take its depth; the
-    smoothness check drops those next to the fattened edge: measured 13 pixels with the other
-    surface's depth (all within 4 px of the border) against 40 without the check."""
+    smoothness check drops those next to the fattened edge: measured 0 pixels with the other
+    surface's depth (13, all within 4 px of the border, with ``smooth_unknown_is_edge=False``: the
+    square's occlusion shadow has no disparity) against 40 without the check."""
     rng = np.random.default_rng(3)
     bg = _texture(rng, H, W + 64)
     fg = _texture(rng, 200, 200)
@@ -368,6 +370,30 @@ def test_template_avoids_depth_edges() -> None:
     assert n == PhotoConfig().n_pixels
     assert checked_far == 0 and loose_far == 0
     assert 2 * checked < loose, (checked, loose)
+
+
+def test_template_treats_pixels_without_disparity_as_a_depth_edge(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Next to pixels without a disparity (the sky beside a leaf, a textureless patch) the depth is
+    unknown, so a window that reaches one is a depth edge: no template pixel within the window's
+    half-width (2 px) of the hole. With ``smooth_unknown_is_edge=False`` (until stop 17) only the
+    window's pixels with a disparity counted, and the pixels along the hole were the strongest."""
+    import slam.photometric as photometric
+
+    rng = np.random.default_rng(5)
+    left = _texture(rng, H, W)
+    disp = np.full((H, W), 12.0, np.float32)
+    disp[:, 300:340] = -1.0  # a vertical strip with no disparity
+    monkeypatch.setattr(photometric, "dense_disparity", lambda *_: disp)
+
+    def beside_hole(config: PhotoConfig) -> int:
+        template = make_template(left, left, CAMERA.left.K, CAMERA.baseline_m, config)
+        assert template is not None
+        u = template.uv[:, 0]
+        assert not np.any((u >= 300) & (u < 340))  # never on the hole itself
+        return int(np.sum(((u >= 298) & (u < 300)) | ((u >= 340) & (u < 342))))
+
+    assert beside_hole(PhotoConfig()) == 0
+    assert beside_hole(PhotoConfig(smooth_unknown_is_edge=False)) > 20
 
 
 @pytest.mark.parametrize("direction", [1.0, -1.0], ids=["forward", "backward"])
