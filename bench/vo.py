@@ -17,7 +17,8 @@ and the process is pinned to one CPU (``os.sched_setaffinity``). Every configura
 the same run: ``before`` is the VO as it was before issue 4 (KLT stereo from zero disparity, no
 gain compensation, frame-to-frame KLT, no pre-smoothing, no photometric refinement:
 ``slam.vo.plain_klt_config()``), ``ours`` the current defaults, ``ours, PnP only``
-the defaults without the photometric keyframe refinement (``photometric=False``). The stage times
+the defaults without the photometric keyframe refinement (``photometric=False``), ``ours, 1 keyframe
+aligned (stop 17)`` the refinement as it was before ``photo_window`` and ``refit_tracks``. The stage times
 are each step's ``VoStep.timings_ms``; a stage's median and p95 are over the frames where it ran
 (detect, stereo and photo only run on keyframes).
 
@@ -58,6 +59,7 @@ CONFIGS = {
     "before": plain_klt_config(),
     "ours": VoConfig(),
     "ours, PnP only": VoConfig(photometric=False),
+    "ours, 1 keyframe aligned (stop 17)": VoConfig(photo_window=1, refit_tracks="forward"),
     "before, kf every frame": plain_klt_config(kf_min_inliers=10**6),
     "ours, kf every frame": replace(VoConfig(), kf_min_inliers=10**6),
 }

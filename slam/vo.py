@@ -28,8 +28,10 @@ Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
 4. *Photometric refinement* (``photometric``, on by default): when a keyframe is made, the motion
    from the previous keyframe is refined by direct alignment (:mod:`slam.photometric`): the keyframe
    nearer the scene (a few thousand pixels with dense-stereo depth) aligned into the other one's
-   image, started from PnP. Its rotation is kept, the translation re-fitted to PnP's inlier tracks,
-   and the step of this frame closes the refined keyframe motion. Corners in foliage are mostly leaf
+   image, started from PnP, and also aligned to the ``photo_window - 1`` keyframes before (the mean
+   of the rotations they give is kept). The translation is re-fitted to tracks that run into the
+   nearer keyframe's image (``refit_tracks``), and the step of this frame closes the refined
+   keyframe motion. Corners in foliage are mostly leaf
    edges, whose tracks are biased; thousands of pixels on smooth-depth texture are not, and the
    rendered vineyard row's rotation drift fell from 0.017-0.020 to 0.008-0.013 deg/m (docs/vo.md).
 
@@ -42,7 +44,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import cv2
@@ -160,6 +162,23 @@ class VoConfig:
     """The refinement is kept only if it turns the PnP motion by at most this much (deg)..."""
     photo_max_change_m: float = 0.05
     """... and moves it by at most this much (m); else the step keeps the PnP motion."""
+    photo_window: int = 4
+    """Keyframes each new keyframe is photometrically aligned to (count): 1 the previous one only; n
+    also the n-1 before it. Each earlier keyframe j gives the step's rotation as its direct motion
+    to the new keyframe less the steps from j to the previous keyframe (already measured), and the
+    step keeps the mean of the n rotations. A bias that every alignment makes then enters the chained
+    rotation about 2 / (n + 1) times (the steps between share it). The extra alignments start from
+    the chained motion and run on the full-size image only (no pyramid)."""
+    refit_tracks: Literal["forward", "expanding"] = "expanding"
+    """Which tracks re-fit the translation of a refined keyframe step (its rotation is the
+    alignment's). ``'forward'``: the old keyframe's points at their temporal tracks in the new one
+    (until stop 18). ``'expanding'``: tracks that run into the nearer keyframe's image, where the
+    scene expands: the temporal tracks for a camera that moved forwards along its optical axis; for
+    one that moved backwards, the new keyframe's points tracked back into the old keyframe's image
+    (KLT with ``klt_window_px``, started where the refined motion puts them, tracks off by more than
+    ``ransac_reproj_px`` dropped). A contracting KLT window is biased (``klt_window_contracting_px``):
+    on the rendered row the rear camera's keyframe steps came out 0.3 % short with the temporal
+    tracks and 0.02 % long with the expanding ones (docs/vo.md)."""
     glare_level: int = 250
     """Image check: a pixel at or above this grey level counts as saturated (grey levels)."""
     glare_max_fraction: float = 0.5
@@ -175,6 +194,10 @@ class VoConfig:
     gives ~2.3 there; EuRoC and KITTI frames give 15-30."""
 
     def __post_init__(self) -> None:
+        if self.photo_window < 1:
+            raise ConfigError(f"VoConfig.photo_window: must be >= 1, got {self.photo_window}")
+        if self.refit_tracks not in ("forward", "expanding"):
+            raise ConfigError(f"VoConfig.refit_tracks: must be forward|expanding, got {self.refit_tracks!r}")
         if self.detector not in ("gftt", "fast"):
             raise ConfigError(f"VoConfig.detector: must be gftt|fast, got {self.detector!r}")
         positive = {
@@ -301,6 +324,7 @@ class StereoVO:
         self._n_detected = 0  # features at the last keyframe attempt (kept + new corners)
         self._n_stereo = 0  # stereo points of this frame's keyframe attempt
         self._contracting = False  # the camera moves backwards along its optical axis (last measured)
+        self._window: list[tuple[_Keyframe, NDArrayF]] = []  # keyframes before the current one, with the motion from each to it
 
     # --- public --------------------------------------------------------------------------------------
     def process(self, stamp: float, left: Image, right: Image) -> VoStep:
@@ -377,13 +401,17 @@ class StereoVO:
         self._T_kf_prev = T_kf_curr
         made = refined = False
         if self._needs_keyframe(kf, T_kf_curr, len(inliers)):
+            window = self._window
             made = self._new_keyframe(left, right, self._pts_prev, times)
             if made:
                 ts = time.perf_counter()
-                T_ref = self._refine_keyframe_step(kf, left, T_kf_curr, points_kf, pts_curr)
+                T_ref = self._refine_keyframe_step(kf, T_kf_curr, points_kf, pts_curr, window)
                 times["photo"] += (time.perf_counter() - ts) * 1e3
                 if T_ref is not None:
                     T_prev_curr, refined = se3.inv(T_kf_prev) @ T_ref, True
+                T_step = T_ref if T_ref is not None else T_kf_curr
+                n_keep = self.config.photo_window - 1
+                self._window = ([(kf, T_step)] + [(k, T @ T_step) for k, T in window])[:n_keep] if n_keep else []
         return finish(VoStep(stamp, T_prev_curr, True, "ok", n_tracked, len(inliers), cov, made, refined=refined))
 
     def check_image(self, img: Image) -> VoReason | None:
@@ -551,6 +579,7 @@ class StereoVO:
         points, good = self._stereo(left, right, pts)
         times["stereo"] += (time.perf_counter() - ts) * 1e3
         self._T_kf_prev = np.eye(4)
+        self._window = []
         self._n_stereo = int(good.sum())
         if int(good.sum()) < self.config.min_tracked:
             log.debug("keyframe: only %d stereo points (< min_tracked %d)", int(good.sum()), self.config.min_tracked)
@@ -565,36 +594,35 @@ class StereoVO:
         return True
 
     def _refine_keyframe_step(
-        self, old: _Keyframe, left: Image, T_kf_curr: NDArrayF, points_kf: NDArrayF, pts: npt.NDArray[np.float32]
+        self, old: _Keyframe, T_kf_curr: NDArrayF, points_kf: NDArrayF, pts: npt.NDArray[np.float32],
+        window: list[tuple[_Keyframe, NDArrayF]] | None = None,
     ) -> NDArrayF | None:
         """The motion from keyframe ``old`` to the new one (this frame), refined photometrically; None: keep PnP's.
 
         The template is the keyframe nearer the scene: the new one when the camera moved forwards
-        along its optical axis (aligned into ``old``'s image), else ``old`` (aligned into ``left``).
-        The alignment's rotation is kept and the translation re-fitted to PnP's inliers
-        (``points_kf`` (N,3) in ``old``, seen at ``pts`` (N,2) here). The result is dropped when the
-        alignment fails or moves the PnP motion by more than ``photo_max_change_deg`` / ``_m``."""
+        along its optical axis (aligned into ``old``'s image), else ``old`` (aligned into the new
+        image). With ``window`` (the keyframes before ``old``, each with its motion to ``old``), the
+        rotation is the mean over those alignments too (``photo_window``). The rotation is kept and
+        the translation re-fitted to tracks (``refit_tracks``): PnP's inliers (``points_kf`` (N,3)
+        in ``old``, seen at ``pts`` (N,2) here), or the new keyframe's points tracked back into
+        ``old``. The result is dropped when the alignment fails or moves the PnP motion by more than
+        ``photo_max_change_deg`` / ``_m``."""
         c, new = self.config, self._kf
         if not c.photometric or new is None:
             return None
-        # Only the template that is aligned needs to exist (fewer than min_pixels qualifying pixels
-        # leave a keyframe without one); the other keyframe gives its image.
-        if T_kf_curr[2, 3] >= 0.0:
-            if new.template is None or old.image is None:
-                return None
-            res = align(new.template, old.image, self.K, T_kf_curr, c.photo)
-            T = None if res is None else res.T_target_template
-        else:
-            if old.template is None:
-                return None
-            res = align(old.template, left, self.K, se3.inv(T_kf_curr), c.photo)
-            T = None if res is None else se3.inv(res.T_target_template)
-        if T is None or res is None or not res.cost_after <= res.cost_before:
-            log.debug("photometric refinement failed (%s); keeping the PnP motion", "no result" if res is None else "cost rose")
+        T = self._align_keyframes(old, new, T_kf_curr, c.photo)
+        if T is None:
+            log.debug("photometric refinement failed; keeping the PnP motion")
             return None
-        # Keep the alignment's rotation; fit the translation to PnP's inlier tracks again. The
-        # translation drift stays that of the tracks (0.2-0.4 %; from the alignment's own: 0.3-0.4 %).
-        T = self._translation_given_rotation(points_kf, pts, T)
+        if window:
+            T = self._fuse_window(window, new, T)
+        # Keep the alignment's rotation; fit the translation to tracks again. The translation drift
+        # stays that of the tracks (0.2-0.4 %; from the alignment's own: 0.3-0.4 %).
+        rev = self._reverse_tracks(old, new, T) if c.refit_tracks == "expanding" and T_kf_curr[2, 3] < 0.0 else None
+        if rev is not None:  # the new keyframe's points in the old (nearer) keyframe's image
+            T = se3.inv(self._translation_given_rotation(*rev, se3.inv(T), reject_px=c.ransac_reproj_px))
+        else:
+            T = self._translation_given_rotation(points_kf, pts, T)
         D = se3.inv(T_kf_curr) @ T
         turn, move = float(np.degrees(se3.rot_angle(D[:3, :3]))), float(np.linalg.norm(D[:3, 3]))
         if turn > c.photo_max_change_deg or move > c.photo_max_change_m:
@@ -602,16 +630,72 @@ class StereoVO:
             return None
         return T
 
-    def _translation_given_rotation(self, points_kf: NDArrayF, pts: npt.NDArray[np.float32], T_kf_curr: NDArrayF) -> NDArrayF:
+    def _align_keyframes(self, a: _Keyframe, b: _Keyframe, T_a_b: NDArrayF, photo: PhotoConfig) -> NDArrayF | None:
+        """The motion ``T_a_b`` (4,4) from keyframe ``a`` to ``b`` aligned photometrically from that guess,
+        the nearer keyframe's template into the other's image; None when that template is missing
+        (fewer than ``min_pixels`` qualifying pixels leave a keyframe without one) or the alignment
+        fails or raises the cost."""
+        if T_a_b[2, 3] >= 0.0:  # b is nearer the scene
+            if b.template is None or a.image is None:
+                return None
+            res = align(b.template, a.image, self.K, T_a_b, photo)
+            T = None if res is None else res.T_target_template
+        else:
+            if a.template is None or b.image is None:
+                return None
+            res = align(a.template, b.image, self.K, se3.inv(T_a_b), photo)
+            T = None if res is None else se3.inv(res.T_target_template)
+        return T if res is not None and res.cost_after <= res.cost_before else None
+
+    def _fuse_window(self, window: list[tuple[_Keyframe, NDArrayF]], new: _Keyframe, T_old_new: NDArrayF) -> NDArrayF:
+        """``T_old_new`` with the mean rotation of its own and those the alignments from the keyframes
+        of ``window`` (each with its motion to ``old``) give."""
+        c = self.config
+        # The chained motion starts each alignment inside the full-size level's basin: no pyramid.
+        photo = replace(c.photo, levels=1)
+        R_a = T_old_new[:3, :3]
+        ws = [np.zeros(3)]
+        for kk, T_kk_old in window:
+            T_b = self._align_keyframes(kk, new, T_kk_old @ T_old_new, photo)
+            if T_b is None:
+                continue
+            w = se3.log_se3(se3.make_T(R_a.T @ (se3.inv(T_kk_old) @ T_b)[:3, :3]))[:3]
+            if np.degrees(np.linalg.norm(w)) <= c.photo_max_change_deg:
+                ws.append(w)
+        out = T_old_new.copy()
+        out[:3, :3] = R_a @ se3.exp_se3(np.r_[np.mean(ws, axis=0), 0.0, 0.0, 0.0])[:3, :3]
+        return out
+
+    def _reverse_tracks(
+        self, old: _Keyframe, new: _Keyframe, T_old_new: NDArrayF
+    ) -> tuple[NDArrayF, npt.NDArray[np.float32]] | None:
+        """The new keyframe's points (N,3, its frame) and their KLT tracks (N,2) in the old keyframe's image."""
+        if old.image is None or new.image is None or new.pts_kf is None or len(new.points_kf) < self.config.min_inliers:
+            return None
+        guess = self.camera.left.project(se3.transform_points(T_old_new, new.points_kf)).astype(np.float32)
+        pts, good = self._track(new.image, old.image, new.pts_kf, guess, self.config.klt_window_px)
+        if int(good.sum()) < self.config.min_inliers:
+            return None
+        return new.points_kf[good], pts[good]
+
+    def _translation_given_rotation(self, points_kf: NDArrayF, pts: npt.NDArray[np.float32], T_kf_curr: NDArrayF,
+                                    reject_px: float | None = None) -> NDArrayF:
         """``T_kf_curr`` with its rotation kept and its translation re-fitted to the tracks: ``points_kf``
-        (N,3) seen at ``pts`` (N,2); Gauss-Newton on the reprojection error, Huber at 1 px."""
+        (N,3) seen at ``pts`` (N,2); Gauss-Newton on the reprojection error, Huber at 1 px.
+        ``reject_px``: after two iterations drop the tracks off by more than this (px), for tracks no
+        RANSAC has vetted (kept if fewer than ``min_inliers`` would remain)."""
         T_ck = se3.inv(T_kf_curr)
         R, t = T_ck[:3, :3], T_ck[:3, 3].copy()
         RX = points_kf @ R.T
         uv = pts.astype(np.float64)
-        for _ in range(5):
+        for it in range(5):
             p = RX + t
-            rf = (self.camera.left.project(p) - uv).reshape(-1)
+            r = self.camera.left.project(p) - uv
+            if reject_px is not None and it == 2:
+                keep = np.linalg.norm(r, axis=1) < reject_px
+                if int(keep.sum()) >= self.config.min_inliers:
+                    RX, uv, p, r = RX[keep], uv[keep], p[keep], r[keep]
+            rf = r.reshape(-1)
             Jf = self._projection_jacobian(p).reshape(-1, 3)
             w = huber_weights(rf, 1.0)
             t -= np.linalg.solve(Jf.T @ (Jf * w[:, None]) + 1e-9 * np.eye(3), Jf.T @ (rf * w))

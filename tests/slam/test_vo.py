@@ -15,7 +15,7 @@ from slam import se3
 from slam.camera import CameraModel, StereoCamera
 from slam.errors import ConfigError
 from slam.imu import integrate_gyro
-from slam.photometric import PhotoConfig, Template, align, make_template
+from slam.photometric import AlignResult, PhotoConfig, Template, align, make_template
 from slam.vo import StereoVO, VoConfig, plain_klt_config, run_vo
 
 NDArrayF = npt.NDArray[np.float64]
@@ -416,8 +416,9 @@ def test_refinement_uses_the_nearer_keyframe(scene: PlaneScene, direction: float
         step = vo.process(0.1 * k, *scene.pair(_along_z(k, direction)))
         if step.keyframe and k > 0:
             assert step.refined and used
-            assert used[-1] is (vo._kf.template if direction > 0 else old)  # type: ignore[union-attr]
+            assert used[0] is (vo._kf.template if direction > 0 else old)  # type: ignore[union-attr]
             checked += 1
+        used.clear()
         T_gt = se3.inv(_along_z(k - 1, direction)) @ _along_z(k, direction)
         if k > 0:
             assert np.linalg.norm(step.T_prev_curr[:3, 3] - T_gt[:3, 3]) < 0.015
@@ -449,6 +450,75 @@ def test_refinement_needs_only_the_aligned_template(scene: PlaneScene, direction
         pytest.fail("no keyframe after the first")
 
 
+@pytest.mark.parametrize("direction", [1.0, -1.0], ids=["forward", "backward"])
+def test_window_of_keyframes_shrinks_a_per_alignment_bias(scene: PlaneScene, direction: float,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every alignment biased by the same 0.05 deg of pitch: aligned to the previous keyframe only,
+    each keyframe step carries it all; aligned to the last three (``photo_window`` 3), a step's
+    rotation is the mean of three estimates, two of which span earlier steps too, and the chained
+    pitch grows about half as fast. Over 10 keyframe steps (0.5 deg of injected bias) measured 0.62
+    -> 0.34 deg forwards, 0.36 -> 0.14 backwards; the recursion alone predicts 0.55 of it."""
+    import slam.vo as vo_module
+
+    bias = se3.exp_se3([np.radians(0.05), 0.0, 0.0, 0.0, 0.0, 0.0])
+    calls: list[int] = []
+
+    def biased(*args: object, **kwargs: object) -> AlignResult | None:
+        res = align(*args, **kwargs)  # type: ignore[arg-type]
+        calls.append(1)
+        return None if res is None else AlignResult(bias @ res.T_target_template, res.n_used, res.cost_before, res.cost_after)
+
+    monkeypatch.setattr(vo_module, "align", biased)
+    frames = [scene.pair(_along_z(k, direction)) for k in range(31)]
+    pitch, n_kf = {}, {}
+    for window in (1, 3):
+        calls.clear()
+        vo = StereoVO(CAMERA, VoConfig(photo_window=window, kf_max_translation_m=0.25))
+        T = np.eye(4)
+        for k, (left, right) in enumerate(frames):
+            step = vo.process(0.1 * k, left, right)
+            assert k == 0 or step.ok
+            T = T @ step.T_prev_curr
+        E = se3.inv(se3.inv(_along_z(0, direction)) @ _along_z(len(frames) - 1, direction)) @ T
+        pitch[window] = abs(np.degrees(se3.log_se3(E)[0]))
+        n_kf[window] = len(calls)
+    # keyframe steps: one alignment each (window 1); up to three each (window 3)
+    assert n_kf[1] >= 9 and n_kf[3] > 2.5 * n_kf[1]
+    assert pitch[1] > 0.7 * 0.05 * n_kf[1]
+    assert pitch[3] < 0.65 * pitch[1], pitch
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0], ids=["forward", "backward"])
+def test_translation_refit_uses_the_expanding_tracks(scene: PlaneScene, direction: float,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """``refit_tracks='expanding'``: moving away from the wall, the new keyframe's points are tracked
+    back into the old (nearer) keyframe's image and re-fit the translation; moving towards it, the
+    temporal tracks already run into the nearer image and no extra track is made. Largest step error
+    measured 12.7 mm backwards (12.3 with ``'forward'``), 7.3 forwards: the wall's depth noise."""
+    used: list[int] = []
+    real = StereoVO._reverse_tracks
+
+    def spy(self: StereoVO, *args: object) -> object:
+        out = real(self, *args)  # type: ignore[arg-type]
+        used.append(0 if out is None else len(out[0]))
+        return out
+
+    monkeypatch.setattr(StereoVO, "_reverse_tracks", spy)
+    vo = StereoVO(CAMERA, VoConfig())
+    n_refined = 0
+    for k in range(12):
+        step = vo.process(0.1 * k, *scene.pair(_along_z(k, direction)))
+        n_refined += step.refined
+        if k > 0:
+            T_gt = se3.inv(_along_z(k - 1, direction)) @ _along_z(k, direction)
+            assert np.linalg.norm(step.T_prev_curr[:3, 3] - T_gt[:3, 3]) < 0.015
+    assert n_refined >= 2
+    if direction > 0:
+        assert used == []
+    else:
+        assert len(used) == n_refined and min(used) >= 100
+
+
 def test_photo_config_validation() -> None:
     for bad in ({"max_disparity_px": 50}, {"dense_matcher": "census"}, {"block_px": 4}, {"block_px": 3},
                 {"smooth_window_px": 4}, {"n_pixels": 0}, {"min_disparity_px": 0.0}, {"coarse_min_step": 0.0},
@@ -458,3 +528,7 @@ def test_photo_config_validation() -> None:
     PhotoConfig(dense_matcher="sgbm", block_px=3)
     with pytest.raises(ConfigError):
         VoConfig(photo_max_change_deg=0.0)
+    with pytest.raises(ConfigError):
+        VoConfig(photo_window=0)
+    with pytest.raises(ConfigError):
+        VoConfig(refit_tracks="backward")  # type: ignore[arg-type]
