@@ -169,16 +169,18 @@ class VoConfig:
     step keeps the mean of the n rotations. A bias that every alignment makes then enters the chained
     rotation about 2 / (n + 1) times (the steps between share it). The extra alignments start from
     the chained motion and run on the full-size image only (no pyramid)."""
-    refit_tracks: Literal["forward", "expanding"] = "expanding"
+    refit_tracks: Literal["forward", "expanding"] = "forward"
     """Which tracks re-fit the translation of a refined keyframe step (its rotation is the
-    alignment's). ``'forward'``: the old keyframe's points at their temporal tracks in the new one
-    (until stop 18). ``'expanding'``: tracks that run into the nearer keyframe's image, where the
-    scene expands: the temporal tracks for a camera that moved forwards along its optical axis; for
-    one that moved backwards, the new keyframe's points tracked back into the old keyframe's image
-    (KLT with ``klt_window_px``, started where the refined motion puts them, tracks off by more than
-    ``ransac_reproj_px`` dropped). A contracting KLT window is biased (``klt_window_contracting_px``):
-    on the rendered row the rear camera's keyframe steps came out 0.3 % short with the temporal
-    tracks and 0.02 % long with the expanding ones (docs/vo.md)."""
+    alignment's). ``'forward'``: the old keyframe's points at their temporal tracks in the new one.
+    ``'expanding'``: tracks that run into the nearer keyframe's image, where the scene expands: the
+    temporal tracks for a camera that moved forwards along its optical axis; for one that moved
+    backwards, the new keyframe's points tracked back into the old keyframe's image (KLT with
+    ``klt_window_px``, started where the refined motion puts them, tracks off by more than
+    ``ransac_reproj_px`` dropped). On the rendered row that removes the rear camera's scale bias
+    (its keyframe steps 0.29 % short with the temporal tracks, 0.00 % with these; seed 2), but
+    doubles the scatter of its forward step (the new keyframe's points are farther and not vetted
+    by RANSAC; the graph's NEES on that axis 1.4 -> 3.4), and the dual drift with the front
+    camera blinded rose more (seed 0: +22.8 %, target 20 %). Not the default (docs/vo.md)."""
     glare_level: int = 250
     """Image check: a pixel at or above this grey level counts as saturated (grey levels)."""
     glare_max_fraction: float = 0.5

@@ -504,7 +504,7 @@ def test_translation_refit_uses_the_expanding_tracks(scene: PlaneScene, directio
         return out
 
     monkeypatch.setattr(StereoVO, "_reverse_tracks", spy)
-    vo = StereoVO(CAMERA, VoConfig())
+    vo = StereoVO(CAMERA, VoConfig(refit_tracks="expanding"))
     n_refined = 0
     for k in range(12):
         step = vo.process(0.1 * k, *scene.pair(_along_z(k, direction)))
