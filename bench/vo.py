@@ -17,8 +17,10 @@ and the process is pinned to one CPU (``os.sched_setaffinity``). Every configura
 the same run: ``before`` is the VO as it was before issue 4 (KLT stereo from zero disparity, no
 gain compensation, frame-to-frame KLT, no pre-smoothing, no photometric refinement:
 ``slam.vo.plain_klt_config()``), ``ours`` the current defaults, ``ours, PnP only``
-the defaults without the photometric keyframe refinement (``photometric=False``), ``ours, 1 keyframe
-aligned (stop 17)`` the refinement as it was before ``photo_window`` and ``refit_tracks``. The stage times
+the defaults without the photometric keyframe refinement (``photometric=False``), ``ours, translation
+from tracks (stop 18)`` the refinement as it was before the translation-only alignment on refined
+depths (``refit_tracks`` forward, ``PhotoConfig.refine_iterations`` 0), ``ours, 1 keyframe aligned
+(stop 17)`` as it was before ``photo_window`` too. The stage times
 are each step's ``VoStep.timings_ms``; a stage's median and p95 are over the frames where it ran
 (detect, stereo and photo only run on keyframes).
 
@@ -49,6 +51,7 @@ import numpy.typing as npt  # noqa: E402
 
 from slam.camera import CameraModel, StereoCamera  # noqa: E402
 from slam.datasets import EurocStereo  # noqa: E402
+from slam.photometric import PhotoConfig  # noqa: E402
 from slam.trajectory import atomic_write_text  # noqa: E402
 from slam.vo import StereoVO, VoConfig, plain_klt_config  # noqa: E402
 
@@ -59,7 +62,9 @@ CONFIGS = {
     "before": plain_klt_config(),
     "ours": VoConfig(),
     "ours, PnP only": VoConfig(photometric=False),
-    "ours, 1 keyframe aligned (stop 17)": VoConfig(photo_window=1, refit_tracks="forward"),
+    "ours, translation from tracks (stop 18)": VoConfig(refit_tracks="forward", photo=PhotoConfig(refine_iterations=0)),
+    "ours, 1 keyframe aligned (stop 17)": VoConfig(photo_window=1, refit_tracks="forward",
+                                                   photo=PhotoConfig(refine_iterations=0)),
     "before, kf every frame": plain_klt_config(kf_min_inliers=10**6),
     "ours, kf every frame": replace(VoConfig(), kf_min_inliers=10**6),
 }

@@ -6,7 +6,9 @@ block matcher by default) and whose disparity is known and smooth around them (n
 foliage against the far background is most of a vineyard image, and a pixel on such an edge mixes
 two surfaces that move differently). :func:`align` finds the pose that carries the template's
 pixels onto the same grey levels in a target image: Gauss-Newton on the Huber-weighted photometric
-error over an image pyramid, coarse to fine, with a brightness offset.
+error over an image pyramid, coarse to fine, with a brightness offset. The template also carries
+its pixels' disparities refined one by one to sub-pixel precision (:func:`refine_disparity`); the
+alignment's translation-only mode uses those.
 
 Used in one direction only: the template is the keyframe that is *nearer* the scene (the later one
 for a camera that moved forwards along its optical axis, the earlier one for one that moved
@@ -83,6 +85,24 @@ class PhotoConfig:
     """The same for the coarser pyramid levels (rad or m), which only bring the pose into the full
     level's basin: on the rendered row 1e-4 and 1e-3 gave the same drift to four digits as 1e-6, with
     a fifth to a quarter less alignment time (docs/vo.md)."""
+    refine_iterations: int = 5
+    """Gauss-Newton iterations that refine each template pixel's disparity on its own, a
+    ``block_px`` window of the left image matched into the right one with a sub-pixel shift along
+    the row, both windows' means removed (0: none, and ``align(..., translation_only=True)`` uses
+    the matcher's disparities). The block matcher's sub-pixel disparities are biased: on the
+    rendered row 0.04 px too large at 16-96 px (0.15 %) and 0.07-0.16 px at 2-16 px, the refined
+    ones 0.00 and 0.02-0.13 px; depths that much too near made the alignment's translation 0.2-0.25 %
+    short (docs/vo.md). The refined depths serve the translation only (:attr:`Template.points_fine`):
+    aligning the rotation on them turned its yaw bias from under 0.001 to 0.002 deg per keyframe step."""
+    refine_min_disparity_px: float = 4.0
+    """Pixels of a smaller matcher disparity keep it (px): they hardly move with the translation,
+    and refined far away their yaw bias grew."""
+    refine_max_change_px: float = 0.5
+    """A refinement that moves the disparity more than this (px) failed: the pixel is left out of
+    the translation."""
+    refine_min_gradient: float = 2.0
+    """A left-image window whose root-mean-square horizontal gradient (its mean removed; grey levels
+    per px) is below this has no disparity to refine (a horizontal wire): left out too."""
     interpolation: Literal["linear", "cubic"] = "linear"
     """How the target image and its gradients are sampled at the carried pixels: bilinear or bicubic
     (OpenCV's ``remap``)."""
@@ -105,6 +125,8 @@ class PhotoConfig:
             raise ConfigError(f"PhotoConfig.block_px: need an odd block (>= 5 for bm), got {self.block_px}")
         if not self.min_disparity_px > 0:
             raise ConfigError(f"PhotoConfig.min_disparity_px: must be > 0, got {self.min_disparity_px}")
+        if self.refine_iterations < 0 or not self.refine_max_change_px > 0 or self.refine_min_gradient < 0:
+            raise ConfigError("PhotoConfig: need refine_iterations >= 0, refine_max_change_px > 0, refine_min_gradient >= 0")
         if self.smooth_window_px < 0 or (self.smooth_window_px and self.smooth_window_px % 2 == 0):
             raise ConfigError(f"PhotoConfig.smooth_window_px: need 0 or an odd window, got {self.smooth_window_px}")
         if self.min_gradient < 0 or self.smooth_max_range_px < 0 or self.smooth_max_range_rel < 0:
@@ -123,6 +145,30 @@ class Template:
     """(N,3) the pixels' 3D points in the keyframe camera (m)."""
     values: NDArrayF
     """(N,) the pixels' grey levels in ``image``."""
+    points_fine: NDArrayF | None = None
+    """(N,3) the same pixels' points from the refined disparities (``refine_iterations``); the
+    pixels nearer than ``refine_min_disparity_px`` keep ``points``, those whose refinement failed
+    are NaN. None: no refinement."""
+
+
+@dataclass
+class AlignTarget:
+    """An image ready to be aligned into (:func:`prepare_target`): per pyramid level, full size
+    first, its grey levels and both gradients in one (H,W,3) float32 image. A keyframe that is the
+    target of several alignments makes it once."""
+
+    stacks: list[npt.NDArray[np.float32]]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        h, w = self.stacks[0].shape[:2]
+        return h, w
+
+
+def prepare_target(image: Image | npt.NDArray[np.float32], levels: int) -> AlignTarget:
+    """``image`` (H,W) as an :class:`AlignTarget` with ``levels`` pyramid levels."""
+    pyramid = _pyramid(np.asarray(image, np.float32), levels)
+    return AlignTarget([np.asarray(cv2.merge([lv, *_gradients(lv)]), np.float32) for lv in pyramid])
 
 
 @dataclass
@@ -190,10 +236,55 @@ def make_template(left: Image, right: Image, K: NDArrayF, baseline_m: float, con
     if len(xs) < c.min_pixels:
         return None
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    z = fx * baseline_m / disp[ys, xs].astype(np.float64)
+    d = disp[ys, xs].astype(np.float64)
     uv = np.column_stack([xs, ys]).astype(np.float64)
-    points = np.column_stack([(uv[:, 0] - cx) * z / fx, (uv[:, 1] - cy) * z / fy, z])
-    return Template(img, uv, points, img[ys, xs].astype(np.float64))
+
+    def backproject(dd: NDArrayF) -> NDArrayF:
+        z = fx * baseline_m / dd
+        return np.column_stack([(uv[:, 0] - cx) * z / fx, (uv[:, 1] - cy) * z / fy, z])
+
+    fine = None
+    if c.refine_iterations:
+        near = d >= c.refine_min_disparity_px
+        d_fine = d.copy()
+        d_fine[near] = refine_disparity(img, right.astype(np.float32), uv[near], d[near], c, gx)
+        fine = backproject(d_fine)
+    return Template(img, uv, backproject(d), img[ys, xs].astype(np.float64), fine)
+
+
+def refine_disparity(left: npt.NDArray[np.float32], right: npt.NDArray[np.float32], uv: NDArrayF, d: NDArrayF,
+                     config: PhotoConfig, gx_left: npt.NDArray[np.float32] | None = None) -> NDArrayF:
+    """Sub-pixel disparities (N,) of the left-image pixels ``uv`` (N,2, integer positions) from the
+    matcher's ``d`` (N,): Gauss-Newton on the shift along the row that carries each ``block_px``
+    window of ``left`` onto ``right`` (both windows' means removed, bilinear sampling of the right
+    image; inverse compositional: the left window's gradient), ``refine_iterations`` times; NaN
+    where it failed (``refine_max_change_px``, ``refine_min_gradient``, or a disparity under
+    ``min_disparity_px``). ``gx_left``: ``left``'s x gradient (:func:`_gradients`) if at hand."""
+    c = config
+    r = c.block_px // 2
+    oy, ox = np.mgrid[-r : r + 1, -r : r + 1]
+    xs, ys = uv[:, 0].astype(np.intp), uv[:, 1].astype(np.intp)
+    h, w = left.shape
+    X = np.clip(xs[:, None] + ox.reshape(1, -1), 0, w - 1)
+    Y = np.clip(ys[:, None] + oy.reshape(1, -1), 0, h - 1)
+    L = left[Y, X]
+    L = L - L.mean(axis=1, keepdims=True)
+    # Inverse compositional: the left window's own gradient, so the Hessian is fixed.
+    G = (_gradients(left)[0] if gx_left is None else gx_left)[Y, X]
+    G -= G.mean(axis=1, keepdims=True)
+    H = np.einsum("ij,ij->i", G, G).astype(np.float64)
+    G /= np.maximum(H, 1e-9)[:, None].astype(np.float32)  # each row now gives its step as G . e
+    Xf, Yf = X.astype(np.float32), Y.astype(np.float32)
+    out = d.astype(np.float64).copy()
+    for _ in range(c.refine_iterations):
+        Rw = cv2.remap(right, Xf - out[:, None].astype(np.float32), Yf, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # right(x - d) - left(x), and right(x - d - s) ~ left(x - s); G sums to zero, so the right
+        # window's mean drops out of G . e
+        out += np.einsum("ij,ij->i", G, Rw - L)
+    failed = (np.abs(out - d) > c.refine_max_change_px) | (H < c.refine_min_gradient**2 * L.shape[1])
+    failed |= ~(out >= c.min_disparity_px)
+    out[failed] = np.nan
+    return out
 
 
 def _gradients(img: npt.NDArray[np.float32]) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
@@ -238,52 +329,74 @@ def _sample(img: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF, interpolatio
 
 
 def align(
-    template: Template, target: Image | npt.NDArray[np.float32], K: NDArrayF, T_guess: NDArrayF, config: PhotoConfig
+    template: Template, target: Image | npt.NDArray[np.float32] | AlignTarget, K: NDArrayF, T_guess: NDArrayF,
+    config: PhotoConfig, translation_only: bool = False,
 ) -> AlignResult | None:
-    """``T_target_template`` (4,4) that best carries ``template``'s pixels onto ``target`` (H,W).
+    """``T_target_template`` (4,4) that best carries ``template``'s pixels onto ``target`` (H,W, or
+    prepared: :func:`prepare_target`, at least ``levels`` deep).
 
     Forward-additive Gauss-Newton on ``target(project(T p_i)) - template(u_i) - b`` (``b``: a
     brightness offset), Huber weights, a left perturbation ``Exp(xi) @ T`` (xi rotation first),
     from the top pyramid level down. Pixels that leave the image or fall behind the camera are
     dropped at each iteration. None when fewer than ``min_pixels`` land in the target.
 
+    ``translation_only``: the rotation of ``T_guess`` is held and only the translation (and the
+    offset) is fitted, on the template's :attr:`~Template.points_fine` where it has them (their
+    pixels without a refined disparity left out).
+
     Matching the pixels in the target's right image as well (twice the residuals) drifted more on
     the rendered row (0.014-0.021 against 0.008-0.013 deg/m), as did dense stereo on half-size
     images (0.022-0.045): docs/vo.md."""
     c = config
     pyr_t = _pyramid(template.image, c.levels)
-    pyr_c = _pyramid(np.asarray(target, np.float32), c.levels)
+    if not isinstance(target, AlignTarget) or len(target.stacks) < c.levels:
+        image = target if not isinstance(target, AlignTarget) else np.ascontiguousarray(target.stacks[0][:, :, 0])
+        target = prepare_target(image, c.levels)
+    stacks = target.stacks
     T = np.array(T_guess, dtype=np.float64)
     bias = 0.0
+    free = np.arange(3, 7) if translation_only else np.arange(7)  # rotation, translation, brightness offset
+    if translation_only and template.points_fine is not None:
+        keep = np.isfinite(template.points_fine[:, 2])
+        template = Template(template.image, template.uv[keep], template.points_fine[keep], template.values[keep])
     X = template.points
-    cost_before = _cost(template, pyr_c[0], K, T, c)
+    cost_before = _cost(template, stacks[0], K, T, c)
     n_used = 0
     for level in range(c.levels - 1, -1, -1):
         s = 0.5**level
-        img_c = pyr_c[level]
+        stack = stacks[level]
         fx, fy, cx, cy = K[0, 0] * s, K[1, 1] * s, K[0, 2] * s, K[1, 2] * s
         uv_s = template.uv * s
         ref = template.values if level == 0 else _sample(pyr_t[level], uv_s[:, 0], uv_s[:, 1], c.interpolation)
-        gx_img, gy_img = _gradients(img_c)
-        for _ in range(c.iterations):
-            p, zs, u, v, inside = _project(X, T, fx, fy, cx, cy, img_c.shape)
+        for _ in range(c.iterations):  # one remap samples the grey level and both gradients
+            p, zs, u, v, inside = _project(X, T, fx, fy, cx, cy, stack.shape)
             n_used = int(inside.sum())
             if n_used < c.min_pixels:
                 return None
             pi, ui, vi, zi = p[inside], u[inside], v[inside], zs[inside]
-            r = _sample(img_c, ui, vi, c.interpolation) - ref[inside] - bias
+            g = cv2.remap(stack, ui.astype(np.float32).reshape(-1, 1), vi.astype(np.float32).reshape(-1, 1),
+                          _INTERPOLATION[c.interpolation], borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3).astype(np.float64)
+            r = g[:, 0] - ref[inside] - bias
             wts = huber_weights(r, c.huber)
-            gx, gy = _sample(gx_img, ui, vi, c.interpolation), _sample(gy_img, ui, vi, c.interpolation)
-            # d(grey)/d(point in the target camera), then the point's motion under Exp(xi): dp = w x p + dv.
-            dI_dp = np.column_stack([gx * fx / zi, gy * fy / zi, -(gx * fx * pi[:, 0] + gy * fy * pi[:, 1]) / zi**2])
-            J = np.column_stack([np.cross(pi, dI_dp), dI_dp, -np.ones(n_used)])
+            # d(grey)/d(point in the target camera), then the point's motion under Exp(xi): dp = w x p + dv,
+            # so d(grey)/dw = p x d(grey)/dp.
+            J = np.empty((n_used, 7))
+            gxf, gyf = g[:, 1] * (fx / zi), g[:, 2] * (fy / zi)
+            J[:, 3], J[:, 4], J[:, 5] = gxf, gyf, -(gxf * pi[:, 0] + gyf * pi[:, 1]) / zi
+            J[:, 0] = pi[:, 1] * J[:, 5] - pi[:, 2] * J[:, 4]
+            J[:, 1] = pi[:, 2] * J[:, 3] - pi[:, 0] * J[:, 5]
+            J[:, 2] = pi[:, 0] * J[:, 4] - pi[:, 1] * J[:, 3]
+            J[:, 6] = -1.0
+            if translation_only:
+                J = J[:, free]
             Jw = J * wts[:, None]
-            step = -np.linalg.solve(J.T @ Jw + 1e-6 * np.eye(7), Jw.T @ r)
+            step = np.zeros(7)
+            step[free] = -np.linalg.solve(J.T @ Jw + 1e-6 * np.eye(len(free)), Jw.T @ r)
             T = se3.exp_se3(step[:6]) @ T
             bias += float(step[6])
             if float(np.abs(step[:6]).max()) < (c.min_step if level == 0 else c.coarse_min_step):
                 break
-    return AlignResult(T, n_used, cost_before, _cost(template, pyr_c[0], K, T, c))
+    return AlignResult(T, n_used, cost_before, _cost(template, stacks[0], K, T, c))
 
 
 def huber_weights(r: NDArrayF, k: float) -> NDArrayF:
@@ -297,11 +410,14 @@ def _huber_mean(r: NDArrayF, k: float) -> float:
     return float(np.mean(np.where(a <= k, 0.5 * r * r, k * (a - 0.5 * k))))
 
 
-def _cost(template: Template, target: npt.NDArray[np.float32], K: NDArrayF, T: NDArrayF, config: PhotoConfig) -> float:
-    """Mean Huber photometric cost of ``template`` carried into ``target`` (full size) by ``T``, the
-    brightness offset fitted (the residuals' median); inf when fewer than ``min_pixels`` land."""
-    _, _, u, v, inside = _project(template.points, T, K[0, 0], K[1, 1], K[0, 2], K[1, 2], target.shape)
+def _cost(template: Template, stack: npt.NDArray[np.float32], K: NDArrayF, T: NDArrayF, config: PhotoConfig) -> float:
+    """Mean Huber photometric cost of ``template`` carried into the target (full size; its
+    :class:`AlignTarget` level, (H,W,3)) by ``T``, the brightness offset fitted (the residuals'
+    median); inf when fewer than ``min_pixels`` land."""
+    _, _, u, v, inside = _project(template.points, T, K[0, 0], K[1, 1], K[0, 2], K[1, 2], stack.shape)
     if int(inside.sum()) < config.min_pixels:
         return float("inf")
-    r = _sample(target, u[inside], v[inside], config.interpolation) - template.values[inside]
+    g = cv2.remap(stack, u[inside].astype(np.float32).reshape(-1, 1), v[inside].astype(np.float32).reshape(-1, 1),
+                  _INTERPOLATION[config.interpolation], borderMode=cv2.BORDER_REPLICATE)
+    r = g.reshape(-1, 3)[:, 0].astype(np.float64) - template.values[inside]
     return _huber_mean(r - float(np.median(r)), config.huber)

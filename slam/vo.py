@@ -29,9 +29,9 @@ Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
    from the previous keyframe is refined by direct alignment (:mod:`slam.photometric`): the keyframe
    nearer the scene (a few thousand pixels with dense-stereo depth) aligned into the other one's
    image, started from PnP, and also aligned to the ``photo_window - 1`` keyframes before (the mean
-   of the rotations they give is kept). The translation is re-fitted to tracks that run into the
-   nearer keyframe's image (``refit_tracks``), and the step of this frame closes the refined
-   keyframe motion. Corners in foliage are mostly leaf
+   of the rotations they give is kept). The translation is then aligned again with that rotation
+   held, on the template's sub-pixel-refined depths (``refit_tracks``), and the step of this frame
+   closes the refined keyframe motion. Corners in foliage are mostly leaf
    edges, whose tracks are biased; thousands of pixels on smooth-depth texture are not, and the
    rendered vineyard row's rotation drift fell from 0.017-0.020 to 0.008-0.013 deg/m (docs/vo.md).
 
@@ -55,7 +55,7 @@ from slam import se3
 from slam.camera import StereoCamera
 from slam.datasets.base import StereoSource
 from slam.errors import ConfigError
-from slam.photometric import PhotoConfig, Template, align, huber_weights, make_template
+from slam.photometric import AlignTarget, PhotoConfig, Template, align, huber_weights, make_template, prepare_target
 from slam.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -169,18 +169,21 @@ class VoConfig:
     step keeps the mean of the n rotations. A bias that every alignment makes then enters the chained
     rotation about 2 / (n + 1) times (the steps between share it). The extra alignments start from
     the chained motion and run on the full-size image only (no pyramid)."""
-    refit_tracks: Literal["forward", "expanding"] = "forward"
-    """Which tracks re-fit the translation of a refined keyframe step (its rotation is the
-    alignment's). ``'forward'``: the old keyframe's points at their temporal tracks in the new one.
-    ``'expanding'``: tracks that run into the nearer keyframe's image, where the scene expands: the
+    refit_tracks: Literal["photometric", "forward", "expanding"] = "photometric"
+    """How the translation of a refined keyframe step is measured again, its rotation being the
+    alignment's. ``'photometric'``: a second alignment of the same template with the rotation held,
+    the translation (and brightness offset) free, on the template's refined depths
+    (``PhotoConfig.refine_iterations``; full-size image only). ``'forward'``: re-fitted to the old
+    keyframe's points at their temporal tracks in the new one (until stop 19). ``'expanding'``:
+    re-fitted to tracks that run into the nearer keyframe's image, where the scene expands: the
     temporal tracks for a camera that moved forwards along its optical axis; for one that moved
     backwards, the new keyframe's points tracked back into the old keyframe's image (KLT with
     ``klt_window_px``, started where the refined motion puts them, tracks off by more than
-    ``ransac_reproj_px`` dropped). On the rendered row that removes the rear camera's scale bias
-    (its keyframe steps 0.29 % short with the temporal tracks, 0.00 % with these; seed 2), but
-    doubles the scatter of its forward step (the new keyframe's points are farther and not vetted
-    by RANSAC; the graph's NEES on that axis 1.4 -> 3.4), and the dual drift with the front
-    camera blinded rose more (seed 0: +22.8 %, target 20 %). Not the default (docs/vo.md)."""
+    ``ransac_reproj_px`` dropped). On the rendered row (seed 0) the keyframe steps' translation
+    errors scattered 1.0-3.5 mm per axis with the tracks and 0.5-0.8 mm with ``'photometric'``; the
+    tracks left the rear camera 0.2 % long (a contracting KLT window), the block matcher's depths
+    left the alignment's own translation 0.2-0.25 % short, the refined depths 0.04-0.08 %
+    (docs/vo.md)."""
     glare_level: int = 250
     """Image check: a pixel at or above this grey level counts as saturated (grey levels)."""
     glare_max_fraction: float = 0.5
@@ -198,8 +201,8 @@ class VoConfig:
     def __post_init__(self) -> None:
         if self.photo_window < 1:
             raise ConfigError(f"VoConfig.photo_window: must be >= 1, got {self.photo_window}")
-        if self.refit_tracks not in ("forward", "expanding"):
-            raise ConfigError(f"VoConfig.refit_tracks: must be forward|expanding, got {self.refit_tracks!r}")
+        if self.refit_tracks not in ("photometric", "forward", "expanding"):
+            raise ConfigError(f"VoConfig.refit_tracks: must be photometric|forward|expanding, got {self.refit_tracks!r}")
         if self.detector not in ("gftt", "fast"):
             raise ConfigError(f"VoConfig.detector: must be gftt|fast, got {self.detector!r}")
         positive = {
@@ -297,6 +300,15 @@ class _Keyframe:
     image: Image | None = None  # the keyframe's left image
     pts_kf: npt.NDArray[np.float32] | None = None  # (N,2) the features' positions in it
     template: Template | None = None  # dense-stereo pixels for the photometric refinement
+    target: AlignTarget | None = None  # the image prepared as an alignment target (made when first needed)
+
+    def align_target(self, levels: int) -> AlignTarget | None:
+        """The keyframe's image as an :class:`~slam.photometric.AlignTarget` (``levels`` deep, made once)."""
+        if self.image is None:
+            return None
+        if self.target is None or len(self.target.stacks) < levels:
+            self.target = prepare_target(self.image, levels)
+        return self.target
 
 
 class StereoVO:
@@ -605,8 +617,9 @@ class StereoVO:
         along its optical axis (aligned into ``old``'s image), else ``old`` (aligned into the new
         image). With ``window`` (the keyframes before ``old``, each with its motion to ``old``), the
         rotation is the mean over those alignments too (``photo_window``). The rotation is kept and
-        the translation re-fitted to tracks (``refit_tracks``): PnP's inliers (``points_kf`` (N,3)
-        in ``old``, seen at ``pts`` (N,2) here), or the new keyframe's points tracked back into
+        the translation measured again (``refit_tracks``): aligned with the rotation held, or
+        re-fitted to tracks, PnP's inliers (``points_kf`` (N,3) in ``old``, seen at ``pts`` (N,2)
+        here; also when that alignment fails) or the new keyframe's points tracked back into
         ``old``. The result is dropped when the alignment fails or moves the PnP motion by more than
         ``photo_max_change_deg`` / ``_m``."""
         c, new = self.config, self._kf
@@ -618,10 +631,16 @@ class StereoVO:
             return None
         if window:
             T = self._fuse_window(window, new, T)
-        # Keep the alignment's rotation; fit the translation to tracks again. The translation drift
-        # stays that of the tracks (0.2-0.4 %; from the alignment's own: 0.3-0.4 %).
+        # Keep the alignment's rotation; measure the translation again (refit_tracks).
+        T_t = None
+        if c.refit_tracks == "photometric":
+            T_t = self._align_keyframes(old, new, T, replace(c.photo, levels=1), translation_only=True)
+            if T_t is None:
+                log.debug("translation-only alignment failed; re-fitting the translation to the tracks")
         rev = self._reverse_tracks(old, new, T) if c.refit_tracks == "expanding" and T_kf_curr[2, 3] < 0.0 else None
-        if rev is not None:  # the new keyframe's points in the old (nearer) keyframe's image
+        if T_t is not None:
+            T = T_t
+        elif rev is not None:  # the new keyframe's points in the old (nearer) keyframe's image
             T = se3.inv(self._translation_given_rotation(*rev, se3.inv(T), reject_px=c.ransac_reproj_px))
         else:
             T = self._translation_given_rotation(points_kf, pts, T)
@@ -632,20 +651,24 @@ class StereoVO:
             return None
         return T
 
-    def _align_keyframes(self, a: _Keyframe, b: _Keyframe, T_a_b: NDArrayF, photo: PhotoConfig) -> NDArrayF | None:
+    def _align_keyframes(self, a: _Keyframe, b: _Keyframe, T_a_b: NDArrayF, photo: PhotoConfig,
+                         translation_only: bool = False) -> NDArrayF | None:
         """The motion ``T_a_b`` (4,4) from keyframe ``a`` to ``b`` aligned photometrically from that guess,
         the nearer keyframe's template into the other's image; None when that template is missing
         (fewer than ``min_pixels`` qualifying pixels leave a keyframe without one) or the alignment
-        fails or raises the cost."""
+        fails or raises the cost. ``translation_only``: the rotation held (``align``'s argument)."""
+        levels = self.config.photo.levels  # every alignment shares a keyframe's prepared target
         if T_a_b[2, 3] >= 0.0:  # b is nearer the scene
-            if b.template is None or a.image is None:
+            target = a.align_target(levels)
+            if b.template is None or target is None:
                 return None
-            res = align(b.template, a.image, self.K, T_a_b, photo)
+            res = align(b.template, target, self.K, T_a_b, photo, translation_only=translation_only)
             T = None if res is None else res.T_target_template
         else:
-            if a.template is None or b.image is None:
+            target = b.align_target(levels)
+            if a.template is None or target is None:
                 return None
-            res = align(a.template, b.image, self.K, se3.inv(T_a_b), photo)
+            res = align(a.template, target, self.K, se3.inv(T_a_b), photo, translation_only=translation_only)
             T = None if res is None else se3.inv(res.T_target_template)
         return T if res is not None and res.cost_after <= res.cost_before else None
 

@@ -15,7 +15,7 @@ from slam import se3
 from slam.camera import CameraModel, StereoCamera
 from slam.errors import ConfigError
 from slam.imu import integrate_gyro
-from slam.photometric import AlignResult, PhotoConfig, Template, align, make_template
+from slam.photometric import AlignResult, PhotoConfig, Template, align, make_template, refine_disparity
 from slam.vo import StereoVO, VoConfig, plain_klt_config, run_vo
 
 NDArrayF = npt.NDArray[np.float64]
@@ -338,6 +338,72 @@ def test_align_recovers_the_motion(scene: PlaneScene, interpolation: str) -> Non
     assert align(template, _blurred(scene, T0)[0], K, away, c) is None
 
 
+def test_refined_disparities_remove_the_block_matchers_bias(scene: PlaneScene) -> None:
+    """The block matcher's depths of the template pixels run 0.31 % short on the textured planes
+    (disparities 8-40 px; measured -0.32, -0.31 and -0.31 % at three distances); refined 0.02 %,
+    0.00 % and 0.06 %. The planes' smooth texture needs a lower gradient floor than the default."""
+    c = PhotoConfig(refine_min_gradient=0.5)
+    K = CAMERA.left.K
+    for k in (1, 5, 10):
+        T = _along_z(k)
+        left, right = _blurred(scene, T)
+        t = make_template(left, right, K, CAMERA.baseline_m, c)
+        assert t is not None and t.points_fine is not None and t.points_fine.shape == t.points.shape
+        fine = np.isfinite(t.points_fine[:, 2])
+        assert fine.mean() > 0.9
+        z_true = scene.depth(T)[t.uv[:, 1].astype(int), t.uv[:, 0].astype(int)]
+        bias_bm = float(np.mean(t.points[:, 2] / z_true - 1.0))
+        bias_fine = float(np.mean(t.points_fine[fine, 2] / z_true[fine] - 1.0))
+        assert bias_bm < -0.002 and abs(bias_fine) < 0.001, (k, bias_bm, bias_fine)
+        # Same pixels, same rays: only the depth changes.
+        np.testing.assert_allclose(t.points_fine[fine, :2] / t.points_fine[fine, 2:], t.points[fine, :2] / t.points[fine, 2:])
+    # Without a refinement the template has no second set; the default gradient floor drops a window
+    # of this texture (too little horizontal gradient to place it).
+    assert make_template(left, right, K, CAMERA.baseline_m, PhotoConfig(refine_iterations=0)).points_fine is None  # type: ignore[union-attr]
+    t = make_template(left, right, K, CAMERA.baseline_m, PhotoConfig())
+    assert t is not None and t.points_fine is not None and np.isnan(t.points_fine[:, 2]).mean() > 0.5
+
+
+def test_refine_disparity_fails_where_it_cannot_place_the_window() -> None:
+    """A horizontal edge (no gradient along the row) and a start more than ``refine_max_change_px``
+    from the true shift give NaN; a textured window from 0.4 px off lands within 0.02 px (measured
+    0.009 px: bilinear sampling of the right image)."""
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (60, 200)).astype(np.float32), (0, 0), 1.5)
+    shift = 10.3  # right(x) = left(x + shift), shifted exactly in the Fourier domain
+    k = np.fft.fftfreq(img.shape[1])
+    right = np.real(np.fft.ifft(np.fft.fft(img, axis=1) * np.exp(2j * np.pi * k * shift)[None, :], axis=1)).astype(np.float32)
+    uv = np.array([[100.0, 30.0], [120.0, 30.0]])
+    c = PhotoConfig()
+    d = refine_disparity(img, right, uv, np.array([shift + 0.4, shift - 0.4]), c)
+    np.testing.assert_allclose(d, shift, atol=0.02)
+    assert np.isnan(refine_disparity(img, right, uv, np.array([shift + 3.0, shift + 3.0]), c)).all()
+    edge = np.zeros((60, 200), np.float32)
+    edge[30:] = 200.0
+    assert np.isnan(refine_disparity(edge, edge, uv, np.array([shift, shift]), c)).all()
+
+
+def test_translation_only_alignment_holds_the_rotation(scene: PlaneScene) -> None:
+    """With the true rotation and a guess 3 cm off, the translation-only alignment keeps the rotation
+    exactly and lands 0.4 mm from the truth (measured; the full alignment: 5.0 mm, 0.046 deg, from
+    the matcher's depths)."""
+    c = PhotoConfig(refine_min_gradient=0.5)
+    K = CAMERA.left.K
+    T0, T1 = _along_z(1), _along_z(5)
+    template = make_template(*_blurred(scene, T1), K, CAMERA.baseline_m, c)
+    assert template is not None
+    T_true = se3.inv(T0) @ T1
+    guess = T_true @ se3.exp_se3([0.0, 0.0, 0.0, 0.02, -0.01, 0.02])
+    target = _blurred(scene, T0)[0]
+    res = align(template, target, K, guess, c, translation_only=True)
+    full = align(template, target, K, guess, c)
+    assert res is not None and full is not None
+    np.testing.assert_allclose(res.T_target_template[:3, :3], guess[:3, :3], atol=1e-12)
+    err = float(np.linalg.norm(res.T_target_template[:3, 3] - T_true[:3, 3]))
+    assert err < 0.0015 and err < 0.5 * float(np.linalg.norm(full.T_target_template[:3, 3] - T_true[:3, 3]))
+    assert res.n_used == int(np.isfinite(template.points_fine[:, 2]).sum())  # type: ignore[index]
+
+
 def test_template_avoids_depth_edges() -> None:
     """A textured square (disparity 24 px) in front of a textured background (8 px). Block matching
     fattens the square by about half a block, so pixels just outside its border take its depth; the
@@ -465,6 +531,8 @@ def test_window_of_keyframes_shrinks_a_per_alignment_bias(scene: PlaneScene, dir
 
     def biased(*args: object, **kwargs: object) -> AlignResult | None:
         res = align(*args, **kwargs)  # type: ignore[arg-type]
+        if kwargs.get("translation_only"):  # holds the rotation it is given (the biased one)
+            return res
         calls.append(1)
         return None if res is None else AlignResult(bias @ res.T_target_template, res.n_used, res.cost_before, res.cost_after)
 
@@ -532,3 +600,6 @@ def test_photo_config_validation() -> None:
         VoConfig(photo_window=0)
     with pytest.raises(ConfigError):
         VoConfig(refit_tracks="backward")  # type: ignore[arg-type]
+    for bad in ({"refine_iterations": -1}, {"refine_max_change_px": 0.0}, {"refine_min_gradient": -1.0}):
+        with pytest.raises(ConfigError):
+            PhotoConfig(**bad)  # type: ignore[arg-type]
