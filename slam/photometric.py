@@ -263,18 +263,17 @@ def refine_disparity(left: npt.NDArray[np.float32], right: npt.NDArray[np.float3
     c = config
     r = c.block_px // 2
     oy, ox = np.mgrid[-r : r + 1, -r : r + 1]
-    xs, ys = uv[:, 0].astype(np.intp), uv[:, 1].astype(np.intp)
-    h, w = left.shape
-    X = np.clip(xs[:, None] + ox.reshape(1, -1), 0, w - 1)
-    Y = np.clip(ys[:, None] + oy.reshape(1, -1), 0, h - 1)
-    L = left[Y, X]
+    Xf = (np.rint(uv[:, :1]) + ox.reshape(1, -1)).astype(np.float32)
+    Yf = (np.rint(uv[:, 1:]) + oy.reshape(1, -1)).astype(np.float32)
+    # The left windows and their x gradients, gathered in one nearest-pixel remap (edges replicated).
+    gx = _gradients(left)[0] if gx_left is None else gx_left
+    LG = cv2.remap(cv2.merge([left, gx]), Xf, Yf, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+    L, G = LG[:, :, 0], LG[:, :, 1]
     L = L - L.mean(axis=1, keepdims=True)
     # Inverse compositional: the left window's own gradient, so the Hessian is fixed.
-    G = (_gradients(left)[0] if gx_left is None else gx_left)[Y, X]
-    G -= G.mean(axis=1, keepdims=True)
+    G = G - G.mean(axis=1, keepdims=True)
     H = np.einsum("ij,ij->i", G, G).astype(np.float64)
     G /= np.maximum(H, 1e-9)[:, None].astype(np.float32)  # each row now gives its step as G . e
-    Xf, Yf = X.astype(np.float32), Y.astype(np.float32)
     out = d.astype(np.float64).copy()
     for _ in range(c.refine_iterations):
         Rw = cv2.remap(right, Xf - out[:, None].astype(np.float32), Yf, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

@@ -179,11 +179,11 @@ class VoConfig:
     temporal tracks for a camera that moved forwards along its optical axis; for one that moved
     backwards, the new keyframe's points tracked back into the old keyframe's image (KLT with
     ``klt_window_px``, started where the refined motion puts them, tracks off by more than
-    ``ransac_reproj_px`` dropped). On the rendered row (seed 0) the keyframe steps' translation
-    errors scattered 1.0-3.5 mm per axis with the tracks and 0.5-0.8 mm with ``'photometric'``; the
-    tracks left the rear camera 0.2 % long (a contracting KLT window), the block matcher's depths
-    left the alignment's own translation 0.2-0.25 % short, the refined depths 0.04-0.08 %
-    (docs/vo.md)."""
+    ``ransac_reproj_px`` dropped). On the rendered row the keyframe steps' translation errors
+    scattered 1.0-3.5 mm per axis with the tracks (seed 0) and 0.45-0.91 mm with ``'photometric'``
+    (four seeds); the tracks left the rear camera 0.2 % long (a contracting KLT window), the block
+    matcher's depths left the alignment's own translation 0.2-0.25 % short, the refined depths
+    0.03-0.08 %; the dual drift fell from 0.125-0.185 % to 0.063-0.088 % (docs/vo.md, "Stop 19")."""
     glare_level: int = 250
     """Image check: a pixel at or above this grey level counts as saturated (grey levels)."""
     glare_max_fraction: float = 0.5
