@@ -91,7 +91,7 @@ class PhotoConfig:
     the row, both windows' means removed (0: none, and ``align(..., translation_only=True)`` uses
     the matcher's disparities). The block matcher's sub-pixel disparities are biased: on the
     rendered row 0.04 px too large at 16-96 px (0.15 %) and 0.07-0.16 px at 2-16 px, the refined
-    ones 0.00 and 0.02-0.13 px; depths that much too near made the alignment's translation 0.2-0.25 %
+    ones 0.00 and 0.02-0.12 px; depths that much too near made the alignment's translation 0.2-0.25 %
     short (docs/vo.md). The refined depths serve the translation only (:attr:`Template.points_fine`):
     aligning the rotation on them turned its yaw bias from under 0.001 to 0.002 deg per keyframe step."""
     refine_min_disparity_px: float = 4.0
@@ -158,11 +158,6 @@ class AlignTarget:
     target of several alignments makes it once."""
 
     stacks: list[npt.NDArray[np.float32]]
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        h, w = self.stacks[0].shape[:2]
-        return h, w
 
 
 def prepare_target(image: Image | npt.NDArray[np.float32], levels: int) -> AlignTarget:
@@ -327,6 +322,14 @@ def _sample(img: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF, interpolatio
     return np.asarray(out, np.float64).reshape(-1)
 
 
+def _sample_stack(stack: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF, interpolation: str) -> NDArrayF:
+    """(N,3) grey level, x and y gradient of an :class:`AlignTarget` level (H,W,3) at (u, v) (N,) each."""
+    mu = u.astype(np.float32).reshape(-1, 1)
+    mv = v.astype(np.float32).reshape(-1, 1)
+    out = cv2.remap(stack, mu, mv, _INTERPOLATION[interpolation], borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(out, np.float64).reshape(-1, 3)
+
+
 def align(
     template: Template, target: Image | npt.NDArray[np.float32] | AlignTarget, K: NDArrayF, T_guess: NDArrayF,
     config: PhotoConfig, translation_only: bool = False,
@@ -373,8 +376,7 @@ def align(
             if n_used < c.min_pixels:
                 return None
             pi, ui, vi, zi = p[inside], u[inside], v[inside], zs[inside]
-            g = cv2.remap(stack, ui.astype(np.float32).reshape(-1, 1), vi.astype(np.float32).reshape(-1, 1),
-                          _INTERPOLATION[c.interpolation], borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3).astype(np.float64)
+            g = _sample_stack(stack, ui, vi, c.interpolation)
             r = g[:, 0] - ref[inside] - bias
             wts = huber_weights(r, c.huber)
             # d(grey)/d(point in the target camera), then the point's motion under Exp(xi): dp = w x p + dv,
@@ -416,7 +418,5 @@ def _cost(template: Template, stack: npt.NDArray[np.float32], K: NDArrayF, T: ND
     _, _, u, v, inside = _project(template.points, T, K[0, 0], K[1, 1], K[0, 2], K[1, 2], stack.shape)
     if int(inside.sum()) < config.min_pixels:
         return float("inf")
-    g = cv2.remap(stack, u[inside].astype(np.float32).reshape(-1, 1), v[inside].astype(np.float32).reshape(-1, 1),
-                  _INTERPOLATION[config.interpolation], borderMode=cv2.BORDER_REPLICATE)
-    r = g.reshape(-1, 3)[:, 0].astype(np.float64) - template.values[inside]
+    r = _sample_stack(stack, u[inside], v[inside], config.interpolation)[:, 0] - template.values[inside]
     return _huber_mean(r - float(np.median(r)), config.huber)
