@@ -327,6 +327,9 @@ class StereoVO:
             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, c.klt_iterations, 0.01),
         )
         self._fast = cv2.FastFeatureDetector.create(threshold=c.fast_threshold, nonmaxSuppression=True)
+        # The window's and the translation-only alignments start inside the full-size level's basin
+        # (from the chained motion, from the refined one): no pyramid.
+        self._photo_full_size = replace(c.photo, levels=1)
         self.reset()
 
     def reset(self) -> None:
@@ -634,7 +637,7 @@ class StereoVO:
         # Keep the alignment's rotation; measure the translation again (refit_tracks).
         T_t = None
         if c.refit_tracks == "photometric":
-            T_t = self._align_keyframes(old, new, T, replace(c.photo, levels=1), translation_only=True)
+            T_t = self._align_keyframes(old, new, T, self._photo_full_size, translation_only=True)
             if T_t is None:
                 log.debug("translation-only alignment failed; re-fitting the translation to the tracks")
         rev = self._reverse_tracks(old, new, T) if c.refit_tracks == "expanding" and T_kf_curr[2, 3] < 0.0 else None
@@ -676,12 +679,10 @@ class StereoVO:
         """``T_old_new`` with the mean rotation of its own and those the alignments from the keyframes
         of ``window`` (each with its motion to ``old``) give."""
         c = self.config
-        # The chained motion starts each alignment inside the full-size level's basin: no pyramid.
-        photo = replace(c.photo, levels=1)
         R_a = T_old_new[:3, :3]
         ws = [np.zeros(3)]
         for kk, T_kk_old in window:
-            T_b = self._align_keyframes(kk, new, T_kk_old @ T_old_new, photo)
+            T_b = self._align_keyframes(kk, new, T_kk_old @ T_old_new, self._photo_full_size)
             if T_b is None:
                 continue
             w = se3.log_se3(se3.make_T(R_a.T @ (se3.inv(T_kk_old) @ T_b)[:3, :3]))[:3]
