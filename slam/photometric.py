@@ -214,7 +214,7 @@ def make_template(left: Image, right: Image, K: NDArrayF, baseline_m: float, con
         valid &= (hi - lo) < np.maximum(c.smooth_max_range_px, c.smooth_max_range_rel * disp)
     img = left.astype(np.float32)
     gx, gy = _gradients(img)
-    score = np.where(valid, np.hypot(gx, gy), np.float32(0.0))
+    score = np.where(valid, np.sqrt(gx * gx + gy * gy), np.float32(0.0))
     s = c.cell_px
     hc, wc = h // s, w // s
     cells = score[: hc * s, : wc * s].reshape(hc, s, wc, s).transpose(0, 2, 1, 3).reshape(hc, wc, s * s)
@@ -297,37 +297,49 @@ def _pyramid(img: npt.NDArray[np.float32], levels: int) -> list[npt.NDArray[np.f
 
 
 def _project(
-    points: NDArrayF, T: NDArrayF, fx: float, fy: float, cx: float, cy: float, shape: tuple[int, ...]
-) -> tuple[NDArrayF, NDArrayF, NDArrayF, NDArrayF, npt.NDArray[np.bool_]]:
-    """``points`` (N,3) carried by ``T`` and projected: the points (N,3), their depth (N,; 1 where
-    behind the camera), u, v (N,) and whether each lands inside an image of ``shape`` (1 px margin)."""
-    p = points @ T[:3, :3].T + T[:3, 3]
-    z = p[:, 2]
-    zs = np.where(z > 1e-3, z, 1.0)
-    u = fx * p[:, 0] / zs + cx
-    v = fy * p[:, 1] / zs + cy
+    points_t: NDArrayF, T: NDArrayF, fx: float, fy: float, cx: float, cy: float, shape: tuple[int, ...]
+) -> tuple[NDArrayF, npt.NDArray[np.bool_]]:
+    """``points_t`` (3,N: one row per axis, the layout the alignment keeps for speed) carried by
+    ``T`` and projected: a (6,N) array of the carried points' x, y, z, their depth (1 where behind
+    the camera), u and v, and whether each lands inside an image of ``shape`` (1 px margin). One
+    array, so that the pixels inside are picked with one indexing."""
+    out = np.empty((6, points_t.shape[1]))
+    p = out[:3]
+    np.matmul(T[:3, :3], points_t, out=p)
+    p += T[:3, 3:4]
+    z = p[2]
+    zs = out[3]
+    zs[:] = np.where(z > 1e-3, z, 1.0)
+    u, v = out[4], out[5]
+    np.divide(fx * p[0], zs, out=u)
+    u += cx
+    np.divide(fy * p[1], zs, out=v)
+    v += cy
     h, w = shape[:2]
     inside = (z > 1e-3) & (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
-    return p, zs, u, v, inside
+    return out, inside
 
 
 _INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
 
 
 def _sample(img: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF, interpolation: str = "linear") -> NDArrayF:
-    """Grey levels of ``img`` at (u, v) (N,) each, bilinear or bicubic (``PhotoConfig.interpolation``)."""
-    mu = u.astype(np.float32).reshape(-1, 1)
-    mv = v.astype(np.float32).reshape(-1, 1)
+    """Grey levels of ``img`` at (u, v) (N,) each, bilinear or bicubic (``PhotoConfig.interpolation``).
+
+    The maps are one row (1,N): OpenCV's remap pays per destination row, and a (N,1) column of
+    maps cost 2.5 times as much for the same values."""
+    mu = u.astype(np.float32).reshape(1, -1)
+    mv = v.astype(np.float32).reshape(1, -1)
     out = cv2.remap(img, mu, mv, _INTERPOLATION[interpolation], borderMode=cv2.BORDER_REPLICATE)
     return np.asarray(out, np.float64).reshape(-1)
 
 
 def _sample_stack(stack: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF, interpolation: str) -> NDArrayF:
-    """(N,3) grey level, x and y gradient of an :class:`AlignTarget` level (H,W,3) at (u, v) (N,) each."""
-    mu = u.astype(np.float32).reshape(-1, 1)
-    mv = v.astype(np.float32).reshape(-1, 1)
+    """(3,N) grey level, x and y gradient of an :class:`AlignTarget` level (H,W,3) at (u, v) (N,) each."""
+    mu = u.astype(np.float32).reshape(1, -1)
+    mv = v.astype(np.float32).reshape(1, -1)
     out = cv2.remap(stack, mu, mv, _INTERPOLATION[interpolation], borderMode=cv2.BORDER_REPLICATE)
-    return np.asarray(out, np.float64).reshape(-1, 3)
+    return np.asarray(out, np.float64).reshape(-1, 3).T
 
 
 def align(
@@ -350,19 +362,20 @@ def align(
     the rendered row (0.014-0.021 against 0.008-0.013 deg/m), as did dense stereo on half-size
     images (0.022-0.045): docs/vo.md."""
     c = config
-    pyr_t = _pyramid(template.image, c.levels)
     if not isinstance(target, AlignTarget) or len(target.stacks) < c.levels:
         image = target if not isinstance(target, AlignTarget) else np.ascontiguousarray(target.stacks[0][:, :, 0])
         target = prepare_target(image, c.levels)
     stacks = target.stacks
     T = np.array(T_guess, dtype=np.float64)
     bias = 0.0
-    free = np.arange(3, 7) if translation_only else np.arange(7)  # rotation, translation, brightness offset
+    # The unknowns: rotation, translation, brightness offset; translation_only leaves out the first three.
+    lo = 3 if translation_only else 0
     if translation_only and template.points_fine is not None:
         keep = np.isfinite(template.points_fine[:, 2])
         template = Template(template.image, template.uv[keep], template.points_fine[keep], template.values[keep])
-    X = template.points
-    cost_before = _cost(template, stacks[0], K, T, c)
+    Xt = np.ascontiguousarray(template.points.T)  # (3,N)
+    pyr_t = _pyramid(template.image, c.levels)
+    cost_before: float | None = None
     n_used = 0
     for level in range(c.levels - 1, -1, -1):
         s = 0.5**level
@@ -370,33 +383,40 @@ def align(
         fx, fy, cx, cy = K[0, 0] * s, K[1, 1] * s, K[0, 2] * s, K[1, 2] * s
         uv_s = template.uv * s
         ref = template.values if level == 0 else _sample(pyr_t[level], uv_s[:, 0], uv_s[:, 1], c.interpolation)
-        for _ in range(c.iterations):  # one remap samples the grey level and both gradients
-            p, zs, u, v, inside = _project(X, T, fx, fy, cx, cy, stack.shape)
+        for it in range(c.iterations):  # one remap samples the grey level and both gradients
+            P, inside = _project(Xt, T, fx, fy, cx, cy, stack.shape)
             n_used = int(inside.sum())
             if n_used < c.min_pixels:
                 return None
-            pi, ui, vi, zi = p[inside], u[inside], v[inside], zs[inside]
-            g = _sample_stack(stack, ui, vi, c.interpolation)
-            r = g[:, 0] - ref[inside] - bias
+            Pi = P[:, inside] if n_used < len(inside) else P
+            pi, zi = Pi[:3], Pi[3]
+            g = _sample_stack(stack, Pi[4], Pi[5], c.interpolation)
+            r = g[0] - (ref[inside] if n_used < len(inside) else ref)
+            if c.levels == 1 and it == 0:  # at T_guess on the full-size image: the cost's own residuals
+                cost_before = _huber_mean(r - float(np.median(r)), c.huber)
+            r -= bias
             wts = huber_weights(r, c.huber)
             # d(grey)/d(point in the target camera), then the point's motion under Exp(xi): dp = w x p + dv,
-            # so d(grey)/dw = p x d(grey)/dp.
-            J = np.empty((n_used, 7))
-            gxf, gyf = g[:, 1] * (fx / zi), g[:, 2] * (fy / zi)
-            J[:, 3], J[:, 4], J[:, 5] = gxf, gyf, -(gxf * pi[:, 0] + gyf * pi[:, 1]) / zi
-            J[:, 0] = pi[:, 1] * J[:, 5] - pi[:, 2] * J[:, 4]
-            J[:, 1] = pi[:, 2] * J[:, 3] - pi[:, 0] * J[:, 5]
-            J[:, 2] = pi[:, 0] * J[:, 4] - pi[:, 1] * J[:, 3]
-            J[:, 6] = -1.0
-            if translation_only:
-                J = J[:, free]
-            Jw = J * wts[:, None]
+            # so d(grey)/dw = p x d(grey)/dp. One row per unknown, the residual last.
+            A = np.empty((8, n_used))
+            gxf, gyf = g[1] * (fx / zi), g[2] * (fy / zi)
+            A[3], A[4] = gxf, gyf
+            A[5] = -(gxf * pi[0] + gyf * pi[1]) / zi
+            A[0] = pi[1] * A[5] - pi[2] * A[4]
+            A[1] = pi[2] * A[3] - pi[0] * A[5]
+            A[2] = pi[0] * A[4] - pi[1] * A[3]
+            A[6] = -1.0
+            A[7] = r
+            M = (A * wts) @ A.T  # [J r]^T W [J r]: J^T W J and J^T W r in one product
+            H = M[lo:7, lo:7] + 1e-6 * np.eye(7 - lo)
             step = np.zeros(7)
-            step[free] = -np.linalg.solve(J.T @ Jw + 1e-6 * np.eye(len(free)), Jw.T @ r)
+            step[lo:] = -np.linalg.solve(H, M[lo:7, 7])
             T = se3.exp_se3(step[:6]) @ T
             bias += float(step[6])
             if float(np.abs(step[:6]).max()) < (c.min_step if level == 0 else c.coarse_min_step):
                 break
+    if cost_before is None:  # a pyramid: the full-size level did not start from T_guess
+        cost_before = _cost(template, stacks[0], K, T_guess, c)
     return AlignResult(T, n_used, cost_before, _cost(template, stacks[0], K, T, c))
 
 
@@ -415,8 +435,8 @@ def _cost(template: Template, stack: npt.NDArray[np.float32], K: NDArrayF, T: ND
     """Mean Huber photometric cost of ``template`` carried into the target (full size; its
     :class:`AlignTarget` level, (H,W,3)) by ``T``, the brightness offset fitted (the residuals'
     median); inf when fewer than ``min_pixels`` land."""
-    _, _, u, v, inside = _project(template.points, T, K[0, 0], K[1, 1], K[0, 2], K[1, 2], stack.shape)
+    P, inside = _project(template.points.T, T, K[0, 0], K[1, 1], K[0, 2], K[1, 2], stack.shape)
     if int(inside.sum()) < config.min_pixels:
         return float("inf")
-    r = _sample_stack(stack, u[inside], v[inside], config.interpolation)[:, 0] - template.values[inside]
+    r = _sample_stack(stack, P[4, inside], P[5, inside], config.interpolation)[0] - template.values[inside]
     return _huber_mean(r - float(np.median(r)), config.huber)
