@@ -8,7 +8,8 @@ Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
 1. *Track*: both images are blurred a little (``presmooth_sigma_px``: aliased texture biases
    KLT), then KLT (pyramidal Lucas-Kanade) carries the 2D features from the keyframe's left image
    into the current one, the previous frame's positions as the initial guess, with a
-   forward-backward check (``track_from='previous'`` chains frame-to-frame instead); each feature
+   forward-backward check whose backward pass starts from the keyframe position with one pyramid
+   level (``fb_levels``; ``track_from='previous'`` chains frame-to-frame instead); each feature
    keeps the 3D point it was given at its keyframe. The window is ``klt_window_px``, or the smaller
    ``klt_window_contracting_px`` while the camera moves backwards along its optical axis (the scene
    contracts in the image, which biases a large window: docs/vo.md).
@@ -103,6 +104,18 @@ class VoConfig:
     """KLT iterations per level (count)."""
     fb_max_px: float = 1.0
     """Forward-backward KLT check: max distance of a point tracked there and back (px)."""
+    fb_levels: int | None = 1
+    """KLT pyramid levels above the base image of the check's backward pass when the forward pass
+    had an initial guess (tracking from the keyframe): that pass starts from the feature's own
+    keyframe position, where a good track lands at once (count; None: ``klt_levels``, until stop
+    20). It was the costliest part of a frame: on ``bench/vo.py``'s vineyard corridor the track
+    stage fell from 20.3 to 15.9 ms per frame with 1 and to 13.4 with 0 (one core, the same
+    session). On the 60 m row every pass still meets its targets; its rotation drift moved both
+    ways, 0.0037-0.0066 -> 0.0040-0.0080 deg/m over the 16 passes (docs/vo.md, "Stop 20"). The
+    check is weaker: of tracks into an unrelated image it passes 10 % (0: 14 %) against 7 % with
+    the full pyramid (``test_forward_backward_check_rejects_tracks_into_another_scene``), and PnP's
+    RANSAC sees the rest. 0 was not taken: on the unit tests' contracting planes its PnP-only steps
+    erred up to 10.4 mm against 7.8 (full pyramid) and 5.0 (1)."""
     presmooth_sigma_px: float = 0.7
     """Gaussian blur (sigma, px) of both images before tracking and stereo matching; 0 disables it.
     Point-sampled (aliased) foliage otherwise biases KLT's sub-pixel positions (vineyard drift: docs/vo.md)."""
@@ -248,6 +261,8 @@ class VoConfig:
         w_c = self.klt_window_contracting_px
         if w_c is not None and (w_c < 3 or w_c % 2 == 0):
             raise ConfigError(f"VoConfig.klt_window_contracting_px: need an odd window >= 3 or None, got {w_c}")
+        if self.fb_levels is not None and self.fb_levels < 0:
+            raise ConfigError(f"VoConfig.fb_levels: must be None or >= 0, got {self.fb_levels}")
         if self.klt_levels < 0 or self.klt_window_px % 2 == 0:
             raise ConfigError(f"VoConfig.klt_window_px/klt_levels: need an odd window and levels >= 0, got "
                               f"{self.klt_window_px}/{self.klt_levels}")  # fmt: skip
@@ -486,6 +501,8 @@ class StereoVO:
             flag = cv2.OPTFLOW_USE_INITIAL_FLOW
             p1 = np.ascontiguousarray(guess.reshape(-1, 1, 2), np.float32).copy()
             p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, p1, flags=flag, **klt)  # type: ignore[call-overload]
+            if self.config.fb_levels is not None:
+                klt = dict(klt, maxLevel=self.config.fb_levels)
             p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, p0.copy(), flags=flag, **klt)  # type: ignore[call-overload]
         p1 = p1.reshape(-1, 2)
         fb = np.linalg.norm(p0b.reshape(-1, 2) - pts0, axis=1)

@@ -174,6 +174,21 @@ def test_temporal_window_follows_the_motion(scene: PlaneScene, direction: float)
     assert step.window_px == cfg.klt_window_px
 
 
+@pytest.mark.parametrize("fb_levels", [None, 1, 0])
+def test_forward_backward_check_rejects_tracks_into_another_scene(scene: PlaneScene, fb_levels: int | None) -> None:
+    """The check keeps the tracks into the next frame and drops most of those into an unrelated
+    image, whatever the backward pass's pyramid (``fb_levels``; measured: 96 % kept against 7 %
+    for None, 10 % for 1, 14 % for 0). Without the check 85 % of the latter pass."""
+    vo = StereoVO(CAMERA, VoConfig(fb_levels=fb_levels))
+    a, b = scene.render(_motion(0)), scene.render(_motion(1))
+    unrelated = PlaneScene(seed=11).render(_motion(1))
+    pts = vo._detect(a, np.zeros((0, 2), np.float32), 300)
+    _, good_next = vo._track(a, b, pts, pts.copy())
+    _, good_other = vo._track(a, unrelated, pts, pts.copy())
+    assert good_next.mean() > 0.9
+    assert good_other.mean() < 0.2
+
+
 def test_blank_images_fail_with_reason(scene: PlaneScene) -> None:
     vo = StereoVO(CAMERA)
     left, right = scene.pair(_motion(0))
@@ -257,6 +272,8 @@ def test_config_validation() -> None:
         VoConfig(presmooth_sigma_px=-1.0)
     with pytest.raises(ConfigError, match="klt_window_contracting_px"):
         VoConfig(klt_window_contracting_px=8)
+    with pytest.raises(ConfigError, match="fb_levels"):
+        VoConfig(fb_levels=-1)
     plain = plain_klt_config(kf_min_inliers=500)
     assert (plain.stereo_matcher, plain.track_from, plain.photometric, plain.kf_min_inliers) == ("klt", "previous", False, 500)
     with pytest.raises(ConfigError, match="track_from"):
@@ -574,7 +591,7 @@ def test_translation_refit_uses_the_expanding_tracks(scene: PlaneScene, directio
     monkeypatch.setattr(StereoVO, "_reverse_tracks", spy)
     vo = StereoVO(CAMERA, VoConfig(refit_tracks="expanding"))
     n_refined = 0
-    for k in range(12):
+    for k in range(16):  # keyframes at 0, 6 and 12 (at 0, 6 and 11 with stop 19's full-pyramid KLT check)
         step = vo.process(0.1 * k, *scene.pair(_along_z(k, direction)))
         n_refined += step.refined
         if k > 0:
@@ -600,6 +617,7 @@ def test_photo_config_validation() -> None:
         VoConfig(photo_window=0)
     with pytest.raises(ConfigError):
         VoConfig(refit_tracks="backward")  # type: ignore[arg-type]
-    for bad in ({"refine_iterations": -1}, {"refine_max_change_px": 0.0}, {"refine_min_gradient": -1.0}):
+    for bad in ({"refine_iterations": -1}, {"refine_max_change_px": 0.0}, {"refine_min_gradient": -1.0},
+                {"uniqueness_ratio": -1}, {"speckle_window_px": -5}):
         with pytest.raises(ConfigError):
             PhotoConfig(**bad)  # type: ignore[arg-type]
