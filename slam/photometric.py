@@ -68,6 +68,16 @@ class PhotoConfig:
     """Dense stereo search range (px, a multiple of 16): points nearer than fx * b / this are not used."""
     block_px: int = 7
     """Dense stereo block size (px, odd; at least 5 for ``'bm'``)."""
+    uniqueness_ratio: int = 10
+    """Dense stereo: the best match's cost must beat every other disparity's by this many percent
+    (OpenCV's ``uniquenessRatio``; 0: no such check). 0 makes the block matcher about a quarter
+    cheaper and left the 60 m row's drift where it was (seed 0, docs/vo.md "Stop 20"), but kept:
+    it is the guard against repeated texture (posts, wires, a hail net)."""
+    speckle_window_px: int = 50
+    """Dense stereo: connected regions of disparity smaller than this (px) are removed as speckle
+    (OpenCV's ``speckleWindowSize``, within ``speckleRange`` 2; 0: no filter, which on the row
+    raised the front camera's translation drift by 20-50 % and left it a pitch bias of -0.001 deg
+    per keyframe step)."""
     dense_matcher: Literal["bm", "sgbm"] = "bm"
     """Dense stereo: OpenCV's block matcher (~22 ms at 640x480, one core) or its semi-global matcher
     (3-way, ~42 ms); on the rendered row the block matcher drifted as little (docs/vo.md)."""
@@ -129,6 +139,8 @@ class PhotoConfig:
             raise ConfigError("PhotoConfig: need refine_iterations >= 0, refine_max_change_px > 0, refine_min_gradient >= 0")
         if self.smooth_window_px < 0 or (self.smooth_window_px and self.smooth_window_px % 2 == 0):
             raise ConfigError(f"PhotoConfig.smooth_window_px: need 0 or an odd window, got {self.smooth_window_px}")
+        if self.uniqueness_ratio < 0 or self.speckle_window_px < 0:
+            raise ConfigError("PhotoConfig: uniqueness_ratio and speckle_window_px must be >= 0")
         if self.min_gradient < 0 or self.smooth_max_range_px < 0 or self.smooth_max_range_rel < 0:
             raise ConfigError("PhotoConfig: min_gradient and smooth_max_range_* must be >= 0")
 
@@ -182,15 +194,16 @@ def dense_disparity(left: Image, right: Image, config: PhotoConfig) -> npt.NDArr
     b = config.block_px
     if config.dense_matcher == "bm":
         bm = cv2.StereoBM.create(numDisparities=config.max_disparity_px, blockSize=b)
-        bm.setUniquenessRatio(10)
+        bm.setUniquenessRatio(config.uniqueness_ratio)
         bm.setTextureThreshold(10)
-        bm.setSpeckleWindowSize(50)
+        bm.setSpeckleWindowSize(config.speckle_window_px)
         bm.setSpeckleRange(2)
         bm.setDisp12MaxDiff(1)
         return np.asarray(bm.compute(left, right), np.float32) / np.float32(16.0)
     sgbm = cv2.StereoSGBM.create(
         minDisparity=0, numDisparities=config.max_disparity_px, blockSize=b, P1=8 * b * b, P2=32 * b * b,
-        disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=50, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+        disp12MaxDiff=1, uniquenessRatio=config.uniqueness_ratio, speckleWindowSize=config.speckle_window_px,
+        speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
     )  # fmt: skip
     return np.asarray(sgbm.compute(left, right), np.float32) / np.float32(16.0)
 
