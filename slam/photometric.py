@@ -337,7 +337,8 @@ _INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
 
 
 def _sample(img: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF, interpolation: str = "linear") -> NDArrayF:
-    """Grey levels of ``img`` at (u, v) (N,) each, bilinear or bicubic (``PhotoConfig.interpolation``).
+    """Grey levels of ``img`` at (u, v) (N,) each, bilinear or bicubic (``PhotoConfig.interpolation``);
+    (N*C,) interleaved for a C-channel image.
 
     The maps are one row (1,N): OpenCV's remap pays per destination row, and a (N,1) column of
     maps cost 2.5 times as much for the same values."""
@@ -349,10 +350,7 @@ def _sample(img: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF, interpolatio
 
 def _sample_stack(stack: npt.NDArray[np.float32], u: NDArrayF, v: NDArrayF, interpolation: str) -> NDArrayF:
     """(3,N) grey level, x and y gradient of an :class:`AlignTarget` level (H,W,3) at (u, v) (N,) each."""
-    mu = u.astype(np.float32).reshape(1, -1)
-    mv = v.astype(np.float32).reshape(1, -1)
-    out = cv2.remap(stack, mu, mv, _INTERPOLATION[interpolation], borderMode=cv2.BORDER_REPLICATE)
-    return np.asarray(out, np.float64).reshape(-1, 3).T
+    return _sample(stack, u, v, interpolation).reshape(-1, 3).T
 
 
 def align(
@@ -401,10 +399,11 @@ def align(
             n_used = int(inside.sum())
             if n_used < c.min_pixels:
                 return None
-            Pi = P[:, inside] if n_used < len(inside) else P
+            all_in = n_used == len(inside)  # then no copies
+            Pi, ref_i = (P, ref) if all_in else (P[:, inside], ref[inside])
             pi, zi = Pi[:3], Pi[3]
             g = _sample_stack(stack, Pi[4], Pi[5], c.interpolation)
-            r = g[0] - (ref[inside] if n_used < len(inside) else ref)
+            r = g[0] - ref_i
             if c.levels == 1 and it == 0:  # at T_guess on the full-size image: the cost's own residuals
                 cost_before = _huber_mean(r - float(np.median(r)), c.huber)
             r -= bias
