@@ -116,6 +116,22 @@ class VoConfig:
     the full pyramid (``test_forward_backward_check_rejects_tracks_into_another_scene``), and PnP's
     RANSAC sees the rest. 0 was not taken: on the unit tests' contracting planes its PnP-only steps
     erred up to 10.4 mm against 7.8 (full pyramid) and 5.0 (1)."""
+    klt_predicted_levels: int | None = 0
+    """KLT pyramid levels above the base image of the temporal forward pass when tracking from the
+    keyframe (``track_from='keyframe'``): its initial guess is then each feature's previous
+    position moved by the motion the last step predicts (constant velocity; the point's own depth
+    error cancels in the difference of its two projections). On ``bench/vo.py``'s vineyard corridor
+    that guess was off by 0.27 px at the median and 0.76 px at the 90th percentile, the previous
+    position by 5.2 and 14.6 px, so the coarse levels are not needed: the track stage fell from
+    15.1 to 8.0 ms per frame (one core, the same session), and more tracks were kept (211 against
+    204 PnP inliers per frame). None: the previous positions as the guess, ``klt_levels`` (until
+    stop 21)."""
+    klt_predicted_retry: float = 0.25
+    """When the predicted forward pass loses more than this fraction of the features (a jolt, a
+    dropped frame: the prediction was wrong), the lost ones are tracked again from their previous
+    positions with ``klt_levels`` (fraction; 0: always retry the lost ones, 1: never). Features
+    leaving the image are lost either way: retrying on every frame won back 4 % of the lost
+    features on the corridor, for 2.9 ms per frame."""
     presmooth_sigma_px: float = 0.7
     """Gaussian blur (sigma, px) of both images before tracking and stereo matching; 0 disables it.
     Point-sampled (aliased) foliage otherwise biases KLT's sub-pixel positions (vineyard drift: docs/vo.md)."""
@@ -261,6 +277,10 @@ class VoConfig:
         w_c = self.klt_window_contracting_px
         if w_c is not None and (w_c < 3 or w_c % 2 == 0):
             raise ConfigError(f"VoConfig.klt_window_contracting_px: need an odd window >= 3 or None, got {w_c}")
+        if not 0.0 <= self.klt_predicted_retry <= 1.0:
+            raise ConfigError(f"VoConfig.klt_predicted_retry: must be in [0, 1], got {self.klt_predicted_retry}")
+        if self.klt_predicted_levels is not None and self.klt_predicted_levels < 0:
+            raise ConfigError(f"VoConfig.klt_predicted_levels: must be None or >= 0, got {self.klt_predicted_levels}")
         if self.fb_levels is not None and self.fb_levels < 0:
             raise ConfigError(f"VoConfig.fb_levels: must be None or >= 0, got {self.fb_levels}")
         if self.klt_levels < 0 or self.klt_window_px % 2 == 0:
@@ -353,6 +373,10 @@ class StereoVO:
         self._kf: _Keyframe | None = None
         self._pts_prev = np.zeros((0, 2), np.float32)  # (N,2) tracked features in the previous left image
         self._T_kf_prev = np.eye(4)
+        self._T_last = np.eye(4)  # the last measured frame-to-frame motion (identity after a failure)
+        self._dt_last = 0.0  # ... and the time it took (s; 0: none)
+        self._stamp_prev: float | None = None
+        self._T_predicted = np.eye(4)  # this frame's motion from the previous one as the last step predicts it
         self._n_detected = 0  # features at the last keyframe attempt (kept + new corners)
         self._n_stereo = 0  # stereo points of this frame's keyframe attempt
         self._contracting = False  # the camera moves backwards along its optical axis (last measured)
@@ -375,8 +399,12 @@ class StereoVO:
 
         self._n_stereo = 0
         win = 0
+        dt = stamp - self._stamp_prev if self._stamp_prev is not None else 0.0
+        self._T_predicted = self._predict(dt)
 
         def finish(step: VoStep) -> VoStep:
+            self._T_last, self._dt_last = (step.T_prev_curr, dt) if step.ok else (np.eye(4), 0.0)
+            self._stamp_prev = stamp
             times["total"] = (time.perf_counter() - t0) * 1e3
             step.timings_ms = times
             step.n_stereo = self._n_stereo
@@ -403,7 +431,7 @@ class StereoVO:
         from_kf = self.config.track_from == "keyframe" and kf.image is not None and kf.pts_kf is not None
         if from_kf:
             assert kf.image is not None and kf.pts_kf is not None
-            pts_curr, good = self._track(kf.image, left, kf.pts_kf, self._pts_prev, win)
+            pts_curr, good = self._track_predicted(kf, left, win)
         else:
             pts_curr, good = self._track(prev_left, left, self._pts_prev, window=win)
         times["track"] = (time.perf_counter() - ts) * 1e3
@@ -483,16 +511,19 @@ class StereoVO:
 
     def _track(
         self, img0: Image, img1: Image, pts0: npt.NDArray[np.float32], guess: npt.NDArray[np.float32] | None = None,
-        window: int | None = None,
+        window: int | None = None, levels: int | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
         """KLT ``pts0`` (N,2) from img0 to img1 with a forward-backward check: positions and a mask.
 
         ``guess`` (N,2): initial positions in img1 (``OPTFLOW_USE_INITIAL_FLOW``); the backward pass
         then starts from ``pts0``. ``window``: KLT window side (px, odd); None: ``klt_window_px``.
+        ``levels``: pyramid levels of the forward pass; None: ``klt_levels``.
         """
         if len(pts0) == 0:
             return pts0.copy(), np.zeros(0, bool)
         klt = self._klt if window is None else dict(self._klt, winSize=(window, window))
+        if levels is not None:
+            klt = dict(klt, maxLevel=levels)
         p0 = np.ascontiguousarray(pts0.reshape(-1, 1, 2), np.float32)
         if guess is None:
             p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, None, **klt)  # type: ignore[call-overload]
@@ -510,6 +541,43 @@ class StereoVO:
         inside = (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
         good = (st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < self.config.fb_max_px) & inside
         return p1.astype(np.float32), good
+
+    def _predict(self, dt: float) -> NDArrayF:
+        """The motion from the previous frame to this one, ``dt`` seconds later, at the last step's
+        velocity (its twist scaled by the ratio of the intervals); identity when there is no last
+        step, or the interval is not positive or over three times the last one."""
+        if self._dt_last <= 0.0 or not 0.0 < dt <= 3.0 * self._dt_last:
+            return np.eye(4)
+        ratio = dt / self._dt_last
+        if abs(ratio - 1.0) < 1e-3:
+            return self._T_last
+        return se3.exp_se3(ratio * se3.log_se3(self._T_last))
+
+    def _track_predicted(self, kf: _Keyframe, img1: Image, window: int) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+        """The keyframe's features tracked into ``img1`` from the keyframe's image (``track_from='keyframe'``).
+
+        With ``klt_predicted_levels`` set, the initial guess is each feature's position in the
+        previous frame moved by the motion the last step predicts (constant velocity), and the
+        forward pass runs that many pyramid levels. When it loses more than ``klt_predicted_retry``
+        of them (a wrong prediction: a jolt, a dropped frame), those are tracked again the old way,
+        from their previous positions with ``klt_levels``."""
+        assert kf.image is not None and kf.pts_kf is not None
+        c, prev = self.config, self._pts_prev
+        if c.klt_predicted_levels is None or len(prev) == 0:
+            return self._track(kf.image, img1, kf.pts_kf, prev, window)
+        T_kf_pred = self._T_kf_prev @ self._T_predicted
+        cam = self.camera.left
+        p_prev = se3.transform_points(se3.inv(self._T_kf_prev), kf.points_kf)
+        p_pred = se3.transform_points(se3.inv(T_kf_pred), kf.points_kf)
+        ok = ((p_prev[:, 2] > 1e-3) & (p_pred[:, 2] > 1e-3))[:, None]
+        flow = cam.project(np.where(ok, p_pred, 1.0)) - cam.project(np.where(ok, p_prev, 1.0))
+        guess = (prev + np.where(ok, flow, 0.0)).astype(np.float32)  # the point's own depth error cancels
+        pts, good = self._track(kf.image, img1, kf.pts_kf, guess, window, levels=c.klt_predicted_levels)
+        lost = np.flatnonzero(~good)
+        if len(lost) > c.klt_predicted_retry * len(good):
+            pts_l, good_l = self._track(kf.image, img1, kf.pts_kf[lost], prev[lost], window)
+            pts[lost], good[lost] = pts_l, good_l
+        return pts, good
 
     def _detect(self, img: Image, existing: npt.NDArray[np.float32], n_wanted: int) -> npt.NDArray[np.float32]:
         """Up to ``n_wanted`` new corners (N,2), bucketed over the grid, away from ``existing``."""
