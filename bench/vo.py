@@ -17,13 +17,16 @@ and the process is pinned to one CPU (``os.sched_setaffinity``). Every configura
 the same run: ``before`` is the VO as it was before issue 4 (KLT stereo from zero disparity, no
 gain compensation, frame-to-frame KLT, no pre-smoothing, no photometric refinement:
 ``slam.vo.plain_klt_config()``), ``ours`` the current defaults, ``ours, PnP only``
-the defaults without the photometric keyframe refinement (``photometric=False``), ``ours, full-pyramid
-check (stop 19)`` the defaults with the forward-backward check's backward pass on the whole KLT
-pyramid (``fb_levels`` None, as until stop 20), ``ours, translation from tracks (stop 18)`` the
-refinement as it was before the translation-only alignment on refined depths (``refit_tracks``
-forward, ``PhotoConfig.refine_iterations`` 0), ``ours, 1 keyframe aligned (stop 17)`` as it was
-before ``photo_window`` too (both with stop 19's check). Stop 20 also made the alignment's inner
-loop cheaper with the same results, so the older settings run faster here than they did then. The stage times
+the defaults without the photometric keyframe refinement (``photometric=False``), ``ours, unpredicted
+track (stop 20)`` the defaults with the temporal KLT started from the previous positions on the
+whole pyramid (``klt_predicted_levels`` None, as until stop 21), ``ours, full-pyramid check (stop
+19)`` also with the forward-backward check's backward pass on the whole KLT pyramid (``fb_levels``
+None, as until stop 20), ``ours, translation from tracks (stop 18)`` the refinement as it was
+before the translation-only alignment on refined depths (``refit_tracks`` forward,
+``PhotoConfig.refine_iterations`` 0), ``ours, 1 keyframe aligned (stop 17)`` as it was before
+``photo_window`` too (both with stop 19's tracking). Stops 20 and 21 also made the alignment's inner
+loop and the stereo row search cheaper with the same results, so the older settings run faster
+here than they did then. The stage times
 are each step's ``VoStep.timings_ms``; a stage's median and p95 are over the frames where it ran
 (detect, stereo and photo only run on keyframes).
 
@@ -65,11 +68,12 @@ CONFIGS = {
     "before": plain_klt_config(),
     "ours": VoConfig(),
     "ours, PnP only": VoConfig(photometric=False),
-    "ours, full-pyramid check (stop 19)": VoConfig(fb_levels=None),
-    "ours, translation from tracks (stop 18)": VoConfig(fb_levels=None, refit_tracks="forward",
+    "ours, unpredicted track (stop 20)": VoConfig(klt_predicted_levels=None),
+    "ours, full-pyramid check (stop 19)": VoConfig(klt_predicted_levels=None, fb_levels=None),
+    "ours, translation from tracks (stop 18)": VoConfig(klt_predicted_levels=None, fb_levels=None, refit_tracks="forward",
                                                         photo=PhotoConfig(refine_iterations=0)),
-    "ours, 1 keyframe aligned (stop 17)": VoConfig(fb_levels=None, photo_window=1, refit_tracks="forward",
-                                                   photo=PhotoConfig(refine_iterations=0)),
+    "ours, 1 keyframe aligned (stop 17)": VoConfig(klt_predicted_levels=None, fb_levels=None, photo_window=1,
+                                                   refit_tracks="forward", photo=PhotoConfig(refine_iterations=0)),
     "before, kf every frame": plain_klt_config(kf_min_inliers=10**6),
     "ours, kf every frame": replace(VoConfig(), kf_min_inliers=10**6),
 }

@@ -7,9 +7,12 @@ Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
    blinded camera is reported as such rather than as a tracking failure.
 1. *Track*: both images are blurred a little (``presmooth_sigma_px``: aliased texture biases
    KLT), then KLT (pyramidal Lucas-Kanade) carries the 2D features from the keyframe's left image
-   into the current one, the previous frame's positions as the initial guess, with a
-   forward-backward check whose backward pass starts from the keyframe position with one pyramid
-   level (``fb_levels``; ``track_from='previous'`` chains frame-to-frame instead); each feature
+   into the current one. The initial guess is each feature's previous position moved by the motion
+   the last step predicts (constant velocity), close enough that the forward pass runs on the base
+   level alone (``klt_predicted_levels``; without a last step, or when that pass loses too many
+   features, the previous positions and the full pyramid). A forward-backward check follows, its
+   backward pass started from the keyframe position with one pyramid level (``fb_levels``;
+   ``track_from='previous'`` chains frame-to-frame instead); each feature
    keeps the 3D point it was given at its keyframe. The window is ``klt_window_px``, or the smaller
    ``klt_window_contracting_px`` while the camera moves backwards along its optical axis (the scene
    contracts in the image, which biases a large window: docs/vo.md).
@@ -24,7 +27,8 @@ Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
    triangulated from disparity (``Z = fx * b / d``). The stereo match first equalises the right
    image's gain and offset to the left's (the two sensors of a pair often differ, EuRoC by ~10%),
    then searches the row by normalized cross-correlation over the whole disparity range for an
-   integer disparity and refines it with KLT started there (``stereo_matcher='ncc'``); plain KLT
+   integer disparity (:func:`ncc_row_search`, all features at once) and refines it with KLT
+   started there (``stereo_matcher='ncc'``); plain KLT
    from zero disparity (``'klt'``) lost half the features on EuRoC.
 4. *Photometric refinement* (``photometric``, on by default): when a keyframe is made, the motion
    from the previous keyframe is refined by direct alignment (:mod:`slam.photometric`): the keyframe
@@ -51,6 +55,7 @@ from typing import Literal
 import cv2
 import numpy as np
 import numpy.typing as npt
+from numpy.lib.stride_tricks import sliding_window_view
 
 from slam import se3
 from slam.camera import StereoCamera
@@ -376,7 +381,7 @@ class StereoVO:
         self._T_last = np.eye(4)  # the last measured frame-to-frame motion (identity after a failure)
         self._dt_last = 0.0  # ... and the time it took (s; 0: none)
         self._stamp_prev: float | None = None
-        self._T_predicted = np.eye(4)  # this frame's motion from the previous one as the last step predicts it
+        self._T_predicted: NDArrayF | None = None  # this frame's motion from the previous one as the last step predicts it
         self._n_detected = 0  # features at the last keyframe attempt (kept + new corners)
         self._n_stereo = 0  # stereo points of this frame's keyframe attempt
         self._contracting = False  # the camera moves backwards along its optical axis (last measured)
@@ -542,12 +547,12 @@ class StereoVO:
         good = (st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < self.config.fb_max_px) & inside
         return p1.astype(np.float32), good
 
-    def _predict(self, dt: float) -> NDArrayF:
+    def _predict(self, dt: float) -> NDArrayF | None:
         """The motion from the previous frame to this one, ``dt`` seconds later, at the last step's
-        velocity (its twist scaled by the ratio of the intervals); identity when there is no last
-        step, or the interval is not positive or over three times the last one."""
+        velocity (its twist scaled by the ratio of the intervals); None when there is no last step,
+        or the interval is not positive or over three times the last one."""
         if self._dt_last <= 0.0 or not 0.0 < dt <= 3.0 * self._dt_last:
-            return np.eye(4)
+            return None
         ratio = dt / self._dt_last
         if abs(ratio - 1.0) < 1e-3:
             return self._T_last
@@ -556,14 +561,14 @@ class StereoVO:
     def _track_predicted(self, kf: _Keyframe, img1: Image, window: int) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
         """The keyframe's features tracked into ``img1`` from the keyframe's image (``track_from='keyframe'``).
 
-        With ``klt_predicted_levels`` set, the initial guess is each feature's position in the
-        previous frame moved by the motion the last step predicts (constant velocity), and the
-        forward pass runs that many pyramid levels. When it loses more than ``klt_predicted_retry``
-        of them (a wrong prediction: a jolt, a dropped frame), those are tracked again the old way,
-        from their previous positions with ``klt_levels``."""
+        With ``klt_predicted_levels`` set and a last step to predict from, the initial guess is each
+        feature's position in the previous frame moved by the motion that step predicts (constant
+        velocity), and the forward pass runs that many pyramid levels. When it loses more than
+        ``klt_predicted_retry`` of them (a wrong prediction: a jolt, a dropped frame), those are
+        tracked again the old way, from their previous positions with ``klt_levels``."""
         assert kf.image is not None and kf.pts_kf is not None
         c, prev = self.config, self._pts_prev
-        if c.klt_predicted_levels is None or len(prev) == 0:
+        if c.klt_predicted_levels is None or self._T_predicted is None or len(prev) == 0:
             return self._track(kf.image, img1, kf.pts_kf, prev, window)
         T_kf_pred = self._T_kf_prev @ self._T_predicted
         cam = self.camera.left
@@ -640,23 +645,7 @@ class StereoVO:
         n = len(pts)
         if n == 0:
             return pts.copy(), np.zeros(0, bool)
-        r = c.stereo_ncc_half_px
-        max_d = int(np.ceil(c.max_disparity_px))
-        h, w = left.shape
-        guess = np.zeros(n, np.float32)
-        score = np.full(n, -1.0)
-        xi = np.rint(pts[:, 0]).astype(int)
-        yi = np.rint(pts[:, 1]).astype(int)
-        for i in range(n):
-            x, y = xi[i], yi[i]
-            if y < r or y + r >= h or x < r or x + r >= w:
-                continue
-            x0 = max(0, x - max_d - r)
-            ncc = cv2.matchTemplate(right[y - r : y + r + 1, x0 : x + r + 1], left[y - r : y + r + 1, x - r : x + r + 1],
-                                    cv2.TM_CCOEFF_NORMED).reshape(-1)  # fmt: skip
-            k = int(np.argmax(ncc))
-            score[i] = ncc[k]
-            guess[i] = x - (x0 + r + k)  # integer disparity of the best patch
+        guess, score = ncc_row_search(left, right, pts, c.stereo_ncc_half_px, int(np.ceil(c.max_disparity_px)))
         p0 = pts.reshape(-1, 1, 2)
         p1 = p0.copy()
         p1[:, 0, 0] -= guess
@@ -667,7 +656,7 @@ class StereoVO:
         p1 = p1.reshape(-1, 2)
         refined = pts[:, 0] - p1[:, 0]
         good = (st.reshape(-1) == 1) & (score >= c.stereo_min_ncc) & (np.abs(refined - guess) <= c.stereo_refine_max_px)
-        good &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1)
+        good &= (p1[:, 0] >= 0) & (p1[:, 0] <= right.shape[1] - 1)
         return p1.astype(np.float32), good
 
     def _new_keyframe(self, left: Image, right: Image, kept: npt.NDArray[np.float32], times: dict[str, float]) -> bool:
@@ -901,6 +890,58 @@ def run_vo(source: StereoSource, config: VoConfig | None = None) -> tuple[Trajec
         log.info("run_vo: %d of %d steps failed (%s)", n_bad, len(steps) - 1,
                  ", ".join(sorted({s.reason for s in steps[1:] if not s.ok})))  # fmt: skip
     return Trajectory(np.asarray(source.stamps, np.float64), poses), steps
+
+
+def ncc_row_search(
+    left: Image, right: Image, pts: npt.NDArray[np.float32], half: int, max_d: int
+) -> tuple[npt.NDArray[np.float32], NDArrayF]:
+    """Integer disparities (N,) of ``pts`` (N,2) and their scores (N,): for each point, the
+    ``2 * half + 1`` square patch of ``left`` around it (rounded to the pixel) correlated along the
+    same row of ``right`` at disparities 0..``max_d`` (those whose patch stays inside ``right``),
+    the best normalised cross-correlation (``cv2.TM_CCOEFF_NORMED``'s, -1..1). Disparity 0 and
+    score -1 where the patch leaves ``left``.
+
+    One vectorised pass: the correlations of all points with every patch of their row as a sum of
+    ``2 * half + 1`` batched products, the patches' sums and sums of squares from box filters
+    (integer grey levels: float32 sums them exactly while they stay below 2**24, as 11 x 11
+    products of at most 255 * 255 do).
+    The same values as ``cv2.matchTemplate`` per point (to ~1e-4; the same argmax on the vineyard
+    and EuRoC frames) at about half the time for 300 points."""
+    n = len(pts)
+    guess, score = np.zeros(n, np.float32), np.full(n, -1.0)
+    h, w = left.shape
+    s, k_n = 2 * half + 1, max_d + 1
+    xi, yi = np.rint(pts[:, 0]).astype(np.intp), np.rint(pts[:, 1]).astype(np.intp)
+    idx = np.flatnonzero((yi >= half) & (yi + half < h) & (xi >= half) & (xi + half < w))
+    if len(idx) == 0:
+        return guess, score
+    x, y = xi[idx], yi[idx]
+    # Right patch k of point m starts at column x - max_d - half + k (disparity max_d - k); the
+    # image is padded on the left so that every strip is a slice, and patches off the image masked.
+    padded = cv2.copyMakeBorder(right, 0, 0, max_d, 0, cv2.BORDER_CONSTANT, value=0)
+    strips = sliding_window_view(padded, (s, k_n + s - 1))[y - half, x - half].astype(np.float32)  # (M,s,K+s-1)
+    tmpl = sliding_window_view(left, (s, s))[y - half, x - half].astype(np.float32)  # (M,s,s)
+    cross = np.zeros((len(idx), 1, k_n), np.float32)
+    for j in range(s):
+        cross += np.matmul(tmpl[:, None, :, j], strips[:, :, j : j + k_n])
+    area = float(s * s)
+    sum_t = tmpl.sum(axis=(1, 2), dtype=np.float64)
+    var_t = np.maximum((tmpl * tmpl).sum(axis=(1, 2), dtype=np.float64) - sum_t * sum_t / area, 0.0)
+    # Sums and sums of squares of every right patch (centred box filters), one contiguous run per point.
+    box = cv2.boxFilter(padded, cv2.CV_32F, (s, s), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    box2 = cv2.sqrBoxFilter(padded, cv2.CV_32F, (s, s), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    sum_r = sliding_window_view(box, k_n, axis=1)[y, x].astype(np.float64)  # (M,K): patch k is centred at x + k
+    sq_r = sliding_window_view(box2, k_n, axis=1)[y, x].astype(np.float64)
+    num = cross[:, 0].astype(np.float64) - sum_t[:, None] * sum_r / area
+    den = np.sqrt(np.maximum(sq_r - sum_r * sum_r / area, 0.0) * var_t[:, None])
+    # cv2.matchTemplate's normalisation: |num| < den -> num / den; < 1.125 den -> +-1; else 0.
+    a = np.abs(num)
+    val = np.where(a < den, num / np.where(den > 0, den, 1.0), np.where(a < 1.125 * den, np.sign(num), 0.0))
+    val[(x - half - max_d)[:, None] + np.arange(k_n)[None, :] < 0] = -np.inf  # patches starting left of the image
+    best = np.argmax(val, axis=1)
+    score[idx] = val[np.arange(len(idx)), best]
+    guess[idx] = max_d - best
+    return guess, score
 
 
 def _match_gain(left: Image, right: Image) -> Image:

@@ -16,7 +16,7 @@ from slam.camera import CameraModel, StereoCamera
 from slam.errors import ConfigError
 from slam.imu import integrate_gyro
 from slam.photometric import AlignResult, PhotoConfig, Template, align, make_template, refine_disparity
-from slam.vo import StereoVO, VoConfig, plain_klt_config, run_vo
+from slam.vo import StereoVO, VoConfig, ncc_row_search, plain_klt_config, run_vo
 
 NDArrayF = npt.NDArray[np.float64]
 EUROC = "euroc_v101_micro_stereo_imu"
@@ -189,6 +189,100 @@ def test_forward_backward_check_rejects_tracks_into_another_scene(scene: PlaneSc
     assert good_other.mean() < 0.2
 
 
+def _smooth_motion(k: float) -> NDArrayF:
+    """T_world_cam of frame k at a constant velocity: 0.12 m/frame forward, 0.5 deg/frame yaw."""
+    return se3.make_T(Rotation.from_euler("y", 0.5 * k, degrees=True).as_matrix(), [0.0, 0.0, 0.12 * k])
+
+
+def test_predicted_track_guess_and_retry(scene: PlaneScene, monkeypatch: pytest.MonkeyPatch) -> None:
+    """At a constant velocity the predicted guesses land on the tracks (the base level alone then
+    tracks them); after a jolt (a frame 5 steps on, with the stamp of the next) the prediction is
+    wrong, and the lost features are tracked again from their previous positions: as many tracks
+    as without the prediction. Without the retry (``klt_predicted_retry`` 1) the base level loses
+    a third of them. PnP only: the tracker is under test."""
+    calls: list[tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]] = []
+    orig = StereoVO._track
+
+    def spy(self: StereoVO, img0: npt.NDArray[np.uint8], img1: npt.NDArray[np.uint8], pts0: npt.NDArray[np.float32],
+            guess: npt.NDArray[np.float32] | None = None, window: int | None = None, levels: int | None = None,
+            ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:  # fmt: skip
+        out = orig(self, img0, img1, pts0, guess, window, levels)
+        if levels is not None and guess is not None:
+            calls.append((guess[out[1]], out[0][out[1]]))
+        return out
+
+    monkeypatch.setattr(StereoVO, "_track", spy)
+    poses = [_smooth_motion(k) for k in range(4)] + [_smooth_motion(8.0)]
+    results = {}
+    for name, cfg in {"predicted": VoConfig(photometric=False), "no retry": VoConfig(photometric=False, klt_predicted_retry=1.0),
+                      "unpredicted": VoConfig(photometric=False, klt_predicted_levels=None)}.items():  # fmt: skip
+        calls.clear()
+        vo = StereoVO(CAMERA, cfg)
+        steps = [vo.process(0.1 * k, *scene.pair(T)) for k, T in enumerate(poses)]
+        results[name] = (steps, list(calls))
+    steps, calls_p = results["predicted"]
+    # Frames 2 and 3 were predicted from the step before (frame 1 has no velocity yet, and is
+    # tracked the old way): within a pixel.
+    assert len(calls_p) == 3
+    for guess, tracked in calls_p[:2]:
+        err = np.linalg.norm(guess - tracked, axis=1)
+        assert np.median(err) < 0.5 and np.percentile(err, 90) < 1.0, np.percentile(err, [50, 90])
+    T_gt = se3.inv(poses[3]) @ poses[4]
+    for name in ("predicted", "unpredicted"):
+        jolt = results[name][0][4]
+        assert jolt.ok and jolt.n_tracked >= 150, (name, jolt.reason, jolt.n_tracked)
+        # 0.6 m and 2.5 deg from the frame before: measured 9.6 mm (predicted) and 3.9 mm (not).
+        assert np.linalg.norm(jolt.T_prev_curr[:3, 3] - T_gt[:3, 3]) < 0.015, name
+    # Measured 142 tracked without the retry against 195 with it (186 unpredicted).
+    n_no_retry = results["no retry"][0][4].n_tracked
+    assert n_no_retry < 0.8 * steps[4].n_tracked, (n_no_retry, steps[4].n_tracked)
+
+
+def test_predict_scales_the_last_step_by_the_interval() -> None:
+    vo = StereoVO(CAMERA, VoConfig())
+    T = se3.make_T(Rotation.from_euler("y", 1.0, degrees=True).as_matrix(), [0.01, 0.0, 0.1])
+    vo._T_last, vo._dt_last = T, 0.1
+    np.testing.assert_allclose(vo._predict(0.1), T, atol=1e-12)
+    np.testing.assert_allclose(vo._predict(0.2), T @ T, atol=1e-12)  # a constant twist
+    for dt in (0.0, -0.1, 0.31):  # no interval, time backwards, a gap: no prediction
+        assert vo._predict(dt) is None
+    vo._dt_last = 0.0  # the last step failed
+    assert vo._predict(0.1) is None
+
+
+def test_ncc_row_search_matches_match_template(data_dir: Path) -> None:
+    """The vectorised row search gives cv2.matchTemplate's best disparity and score per point, on
+    real EuRoC pairs (the right sensor darker: gain-compensated as the VO does), points near the
+    borders included."""
+    from slam.datasets import EurocStereo
+    from slam.vo import _match_gain
+
+    src = EurocStereo(data_dir / EUROC)
+    r, n_checked = 5, 0
+    for k, frame in enumerate(src):
+        if k % 4:
+            continue
+        left, right = frame.left, _match_gain(frame.left, frame.right)
+        pts = cv2.goodFeaturesToTrack(left, 200, 0.01, 10).reshape(-1, 2).astype(np.float32)
+        h, w = left.shape
+        edges = [[2.0, 100.0], [w - 3.0, 100.0], [50.0, 2.0], [30.4, 200.6], [w - 6.0, h - 6.0]]
+        pts = np.vstack([pts, edges]).astype(np.float32)
+        for max_d in (160, 40):
+            guess, score = ncc_row_search(left, right, pts, r, max_d)
+            for (x, y), g, sc in zip(np.rint(pts).astype(int), guess, score, strict=True):
+                if y < r or y + r >= h or x < r or x + r >= w:
+                    assert g == 0 and sc == -1.0
+                    continue
+                x0 = max(0, x - max_d - r)
+                ncc = cv2.matchTemplate(right[y - r : y + r + 1, x0 : x + r + 1], left[y - r : y + r + 1, x - r : x + r + 1],
+                                        cv2.TM_CCOEFF_NORMED).reshape(-1)  # fmt: skip
+                assert abs(sc - ncc.max()) < 2e-3
+                if ncc.max() > 0.5:  # a clear best (low scores may tie within matchTemplate's rounding)
+                    assert g == x - (x0 + r + int(np.argmax(ncc)))
+                n_checked += 1
+    assert n_checked > 1000
+
+
 def test_blank_images_fail_with_reason(scene: PlaneScene) -> None:
     vo = StereoVO(CAMERA)
     left, right = scene.pair(_motion(0))
@@ -274,6 +368,10 @@ def test_config_validation() -> None:
         VoConfig(klt_window_contracting_px=8)
     with pytest.raises(ConfigError, match="fb_levels"):
         VoConfig(fb_levels=-1)
+    with pytest.raises(ConfigError, match="klt_predicted_levels"):
+        VoConfig(klt_predicted_levels=-1)
+    with pytest.raises(ConfigError, match="klt_predicted_retry"):
+        VoConfig(klt_predicted_retry=1.5)
     plain = plain_klt_config(kf_min_inliers=500)
     assert (plain.stereo_matcher, plain.track_from, plain.photometric, plain.kf_min_inliers) == ("klt", "previous", False, 500)
     with pytest.raises(ConfigError, match="track_from"):
