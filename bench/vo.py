@@ -17,11 +17,12 @@ and the process is pinned to one CPU (``os.sched_setaffinity``). Every configura
 the same run: ``before`` is the VO as it was before issue 4 (KLT stereo from zero disparity, no
 gain compensation, frame-to-frame KLT, no pre-smoothing, no photometric refinement:
 ``slam.vo.plain_klt_config()``), ``ours`` the current defaults, ``ours, PnP only``
-the defaults without the photometric keyframe refinement (``photometric=False``), ``ours, unpredicted
-track (stop 20)`` the defaults with the temporal KLT started from the previous positions on the
-whole pyramid (``klt_predicted_levels`` None, as until stop 21), ``ours, full-pyramid check (stop
-19)`` also with the forward-backward check's backward pass on the whole KLT pyramid (``fb_levels``
-None, as until stop 20), ``ours, translation from tracks (stop 18)`` the refinement as it was
+the defaults without the photometric keyframe refinement (``photometric=False``), ``ours, stop 20's
+settings`` the defaults with the temporal KLT started from the previous positions on the whole
+pyramid (``klt_predicted_levels`` None) and the block matcher's uniqueness check on
+(``PhotoConfig.uniqueness_ratio`` 10), as until stop 21; ``ours, full-pyramid check (stop 19)``
+also with the forward-backward check's backward pass on the whole KLT pyramid (``fb_levels`` None,
+as until stop 20), ``ours, translation from tracks (stop 18)`` the refinement as it was
 before the translation-only alignment on refined depths (``refit_tracks`` forward,
 ``PhotoConfig.refine_iterations`` 0), ``ours, 1 keyframe aligned (stop 17)`` as it was before
 ``photo_window`` too (both with stop 19's tracking). Stops 20 and 21 also made the alignment's inner
@@ -68,12 +69,14 @@ CONFIGS = {
     "before": plain_klt_config(),
     "ours": VoConfig(),
     "ours, PnP only": VoConfig(photometric=False),
-    "ours, unpredicted track (stop 20)": VoConfig(klt_predicted_levels=None),
-    "ours, full-pyramid check (stop 19)": VoConfig(klt_predicted_levels=None, fb_levels=None),
+    "ours, stop 20's settings": VoConfig(klt_predicted_levels=None, photo=PhotoConfig(uniqueness_ratio=10)),
+    "ours, full-pyramid check (stop 19)": VoConfig(klt_predicted_levels=None, fb_levels=None,
+                                                   photo=PhotoConfig(uniqueness_ratio=10)),
     "ours, translation from tracks (stop 18)": VoConfig(klt_predicted_levels=None, fb_levels=None, refit_tracks="forward",
-                                                        photo=PhotoConfig(refine_iterations=0)),
+                                                        photo=PhotoConfig(refine_iterations=0, uniqueness_ratio=10)),
     "ours, 1 keyframe aligned (stop 17)": VoConfig(klt_predicted_levels=None, fb_levels=None, photo_window=1,
-                                                   refit_tracks="forward", photo=PhotoConfig(refine_iterations=0)),
+                                                   refit_tracks="forward",
+                                                   photo=PhotoConfig(refine_iterations=0, uniqueness_ratio=10)),
     "before, kf every frame": plain_klt_config(kf_min_inliers=10**6),
     "ours, kf every frame": replace(VoConfig(), kf_min_inliers=10**6),
 }

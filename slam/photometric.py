@@ -68,11 +68,16 @@ class PhotoConfig:
     """Dense stereo search range (px, a multiple of 16): points nearer than fx * b / this are not used."""
     block_px: int = 7
     """Dense stereo block size (px, odd; at least 5 for ``'bm'``)."""
-    uniqueness_ratio: int = 10
+    uniqueness_ratio: int = 0
     """Dense stereo: the best match's cost must beat every other disparity's by this many percent
-    (OpenCV's ``uniquenessRatio``; 0: no such check). 0 makes the block matcher about a quarter
-    cheaper and left the 60 m row's drift where it was (seed 0, docs/vo.md "Stop 20"), but kept:
-    it is the guard against repeated texture (posts, wires, a hail net)."""
+    (OpenCV's ``uniquenessRatio``; 0: no such check, since stop 21; 10 until then). The check is a
+    guard against repeated texture, but the template's own checks already drop what it would: a
+    pixel needs a disparity smooth and known all over its window (``smooth_*``), which the thin
+    threads of a hail net against the sky and horizontal wires (no disparity along the row) do not
+    have, and the matcher's left-right check stays on. Off, the block matcher is a quarter cheaper
+    (the VO 10 % faster), and nothing measured drifted more: the 60 m row on four seeds
+    (docs/vo.md, "Stop 21") and the pixels demo's three presets, the hail net's rendered included
+    (its VO 0.23 % and 0.0150 deg/m against 0.27 % and 0.0171 with the check)."""
     speckle_window_px: int = 50
     """Dense stereo: connected regions of disparity smaller than this (px) are removed as speckle
     (OpenCV's ``speckleWindowSize``, within ``speckleRange`` 2; 0: no filter, which on the row

@@ -395,10 +395,7 @@ class StereoVO:
         t0 = time.perf_counter()
         times: dict[str, float] = {"check": 0.0, "detect": 0.0, "stereo": 0.0, "track": 0.0, "pnp": 0.0, "photo": 0.0}
         raw_left = left  # the image check keeps its thresholds on the raw image
-        if self.config.presmooth_sigma_px > 0:
-            sg = self.config.presmooth_sigma_px
-            left = np.asarray(cv2.GaussianBlur(left, (0, 0), sg), np.uint8)
-            right = np.asarray(cv2.GaussianBlur(right, (0, 0), sg), np.uint8)
+        left = self._presmooth(left)  # the right image only where a keyframe is made (_new_keyframe)
         prev_left, kf = self._prev_left, self._kf
         self._prev_left = left
 
@@ -659,8 +656,15 @@ class StereoVO:
         good &= (p1[:, 0] >= 0) & (p1[:, 0] <= right.shape[1] - 1)
         return p1.astype(np.float32), good
 
+    def _presmooth(self, img: Image) -> Image:
+        """``img`` blurred by ``presmooth_sigma_px`` (unchanged for 0)."""
+        sg = self.config.presmooth_sigma_px
+        return np.asarray(cv2.GaussianBlur(img, (0, 0), sg), np.uint8) if sg > 0 else img
+
     def _new_keyframe(self, left: Image, right: Image, kept: npt.NDArray[np.float32], times: dict[str, float]) -> bool:
-        """Make the current frame the keyframe from ``kept`` (N,2) features plus new ones; False if too few."""
+        """Make the current frame the keyframe from ``kept`` (N,2) features plus new ones; False if too few.
+        ``left`` is already presmoothed, ``right`` not yet (it serves keyframes only)."""
+        right = self._presmooth(right)
         ts = time.perf_counter()
         new = self._detect(left, kept, self.config.max_features - len(kept))
         self._n_detected = len(kept) + len(new)
@@ -838,13 +842,14 @@ class StereoVO:
         It is the same for ``T_prev_curr`` (a fixed left factor). Point depth noise is not included.
         """
         x, y, z = points_curr[:, 0], points_curr[:, 1], points_curr[:, 2]
-        n = len(points_curr)
-        J_proj = self._projection_jacobian(points_curr)
-        skew = np.zeros((n, 3, 3))
-        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -z, y, -x
-        skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = z, -y, x
-        J = np.einsum("nij,njk->nik", J_proj, np.concatenate([skew, -np.broadcast_to(np.eye(3), (n, 3, 3))], axis=2))
-        JtJ = np.einsum("nji,njk->ik", J, J)
+        fx, fy = self._fx, self._fy
+        xz, yz, iz = x / z, y / z, 1.0 / z
+        # J_proj @ [[p]x, -I] written out: rows u (first N) and v, columns w then v.
+        J = np.empty((2, len(points_curr), 6))
+        J[0] = np.column_stack([fx * xz * yz, -fx * (1.0 + xz * xz), fx * yz, -fx * iz, np.zeros_like(z), fx * xz * iz])
+        J[1] = np.column_stack([fy * (1.0 + yz * yz), -fy * xz * yz, -fy * xz, np.zeros_like(z), -fy * iz, fy * yz * iz])
+        J2 = J.reshape(-1, 6)
+        JtJ = J2.T @ J2
         cov = self.config.sigma_px**2 * np.linalg.pinv(JtJ)
         return np.asarray(0.5 * (cov + cov.T), dtype=np.float64)
 

@@ -124,8 +124,10 @@ def test_synthetic_motion_recovered(scene: PlaneScene, config: VoConfig) -> None
         T_err = se3.inv(T_gt) @ step.T_prev_curr
         rot_err_deg = np.degrees(float(se3.rot_angle(T_err[:3, :3])))
         trans_err_m = float(np.linalg.norm(step.T_prev_curr[:3, 3] - T_gt[:3, 3]))
-        # Per step 0.15 m / 0.8 deg of true motion; measured at most 0.068 deg and 9.6 mm (keyframe
-        # KLT), 0.049 deg and 8.4 mm (chained), 0.049 deg and 5.7 mm (photometric), the largest at
+        # Per step 0.15 m / 0.8 deg of true motion; measured at most 0.062 deg and 9.5 mm (keyframe
+        # KLT), 0.049 deg and 8.4 mm (chained), 0.082 deg and 12.7 mm (photometric; 0.049 and 7.5
+        # with the temporal track unpredicted, klt_predicted_levels None: the same tracks to 0.04
+        # px, two or three more of them kept, and PnP's RANSAC picks another set), the largest at
         # keyframes (the step closes the motion since the last one, 0.6 m). Wall at 8 m: disparity
         # 6 px, so depth noise dominates. Tolerances 0.1 deg and 1.5 cm.
         assert rot_err_deg < 0.1, f"step {k}: rotation error {rot_err_deg:.3f} deg"
