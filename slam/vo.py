@@ -5,17 +5,17 @@ Pipeline per frame (keyframe-based, frame-to-keyframe PnP):
 0. *Check*: a cheap look at a 4x-downsampled left image before any tracking: mostly saturated or
    washed out gives ``reason='glare'``, too little contrast or gradient energy ``'no_texture'``, so a
    blinded camera is reported as such rather than as a tracking failure.
-1. *Track*: both images are blurred a little (``presmooth_sigma_px``: aliased texture biases
-   KLT), then KLT (pyramidal Lucas-Kanade) carries the 2D features from the keyframe's left image
-   into the current one. The initial guess is each feature's previous position moved by the motion
-   the last step predicts (constant velocity), close enough that the forward pass runs on the base
-   level alone (``klt_predicted_levels``; without a last step, or when that pass loses too many
-   features, the previous positions and the full pyramid). A forward-backward check follows, its
-   backward pass started from the keyframe position with one pyramid level (``fb_levels``;
-   ``track_from='previous'`` chains frame-to-frame instead); each feature
-   keeps the 3D point it was given at its keyframe. The window is ``klt_window_px``, or the smaller
-   ``klt_window_contracting_px`` while the camera moves backwards along its optical axis (the scene
-   contracts in the image, which biases a large window: docs/vo.md).
+1. *Track*: the images are blurred a little (``presmooth_sigma_px``: aliased texture biases KLT; the
+   right one only when a keyframe is made), then KLT (pyramidal Lucas-Kanade) carries the 2D
+   features from the keyframe's left image into the current one. The initial guess is each feature's
+   previous position moved by the motion the last step predicts (constant velocity), close enough
+   that the forward pass runs on the base level alone (``klt_predicted_levels``; without a last
+   step, or when that pass loses too many features, the previous positions and the full pyramid). A
+   forward-backward check follows, its backward pass started from the keyframe position with one
+   pyramid level (``fb_levels``; ``track_from='previous'`` chains frame-to-frame instead); each
+   feature keeps the 3D point it was given at its keyframe. The window is ``klt_window_px``, or the
+   smaller ``klt_window_contracting_px`` while the camera moves backwards along its optical axis
+   (the scene contracts in the image, which biases a large window: docs/vo.md).
 2. *Pose*: ``cv2.solvePnPRansac`` (keyframe 3D points, current 2D points) then
    ``cv2.solvePnPRefineLM`` on the inliers gives ``T_kf_curr``; the step reported is
    ``T_prev_curr = inv(T_kf_prev) @ T_kf_curr``. Measuring against the keyframe rather than the
