@@ -909,9 +909,10 @@ def ncc_row_search(
     One vectorised pass: the correlations of all points with every patch of their row as a sum of
     ``2 * half + 1`` batched products, the patches' sums and sums of squares from box filters
     (integer grey levels: float32 sums them exactly while they stay below 2**24, as 11 x 11
-    products of at most 255 * 255 do).
-    The same values as ``cv2.matchTemplate`` per point (to ~1e-4; the same argmax on the vineyard
-    and EuRoC frames) at about half the time for 300 points."""
+    products of at most 255 * 255 do). The same scores as ``cv2.matchTemplate`` per point to about
+    1e-4 (8e-3 at worst, on weak correlations: ``matchTemplate`` rounds in float32), the same
+    disparity on the vineyard and EuRoC frames but at 3 of 19596 points, all scoring under 0.15;
+    about half the time of a ``matchTemplate`` call per point for 300 points."""
     n = len(pts)
     guess, score = np.zeros(n, np.float32), np.full(n, -1.0)
     h, w = left.shape
