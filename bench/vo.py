@@ -65,18 +65,18 @@ from slam.vo import StereoVO, VoConfig, plain_klt_config  # noqa: E402
 Image = npt.NDArray[np.uint8]
 EUROC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc_v101_micro_stereo_imu"
 STAGES = ("check", "detect", "stereo", "track", "pnp", "photo", "total")
+# Each older stop's settings: the next stop's with what that stop changed put back.
+_STOP20 = VoConfig(klt_predicted_levels=None, photo=PhotoConfig(uniqueness_ratio=10))
+_STOP19 = replace(_STOP20, fb_levels=None)
+_STOP18 = replace(_STOP19, refit_tracks="forward", photo=replace(_STOP20.photo, refine_iterations=0))
 CONFIGS = {
     "before": plain_klt_config(),
     "ours": VoConfig(),
     "ours, PnP only": VoConfig(photometric=False),
-    "ours, stop 20's settings": VoConfig(klt_predicted_levels=None, photo=PhotoConfig(uniqueness_ratio=10)),
-    "ours, full-pyramid check (stop 19)": VoConfig(klt_predicted_levels=None, fb_levels=None,
-                                                   photo=PhotoConfig(uniqueness_ratio=10)),
-    "ours, translation from tracks (stop 18)": VoConfig(klt_predicted_levels=None, fb_levels=None, refit_tracks="forward",
-                                                        photo=PhotoConfig(refine_iterations=0, uniqueness_ratio=10)),
-    "ours, 1 keyframe aligned (stop 17)": VoConfig(klt_predicted_levels=None, fb_levels=None, photo_window=1,
-                                                   refit_tracks="forward",
-                                                   photo=PhotoConfig(refine_iterations=0, uniqueness_ratio=10)),
+    "ours, stop 20's settings": _STOP20,
+    "ours, full-pyramid check (stop 19)": _STOP19,
+    "ours, translation from tracks (stop 18)": _STOP18,
+    "ours, 1 keyframe aligned (stop 17)": replace(_STOP18, photo_window=1),
     "before, kf every frame": plain_klt_config(kf_min_inliers=10**6),
     "ours, kf every frame": replace(VoConfig(), kf_min_inliers=10**6),
 }

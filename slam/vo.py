@@ -381,7 +381,6 @@ class StereoVO:
         self._T_last = np.eye(4)  # the last measured frame-to-frame motion (identity after a failure)
         self._dt_last = 0.0  # ... and the time it took (s; 0: none)
         self._stamp_prev: float | None = None
-        self._T_predicted: NDArrayF | None = None  # this frame's motion from the previous one as the last step predicts it
         self._n_detected = 0  # features at the last keyframe attempt (kept + new corners)
         self._n_stereo = 0  # stereo points of this frame's keyframe attempt
         self._contracting = False  # the camera moves backwards along its optical axis (last measured)
@@ -402,7 +401,6 @@ class StereoVO:
         self._n_stereo = 0
         win = 0
         dt = stamp - self._stamp_prev if self._stamp_prev is not None else 0.0
-        self._T_predicted = self._predict(dt)
 
         def finish(step: VoStep) -> VoStep:
             self._T_last, self._dt_last = (step.T_prev_curr, dt) if step.ok else (np.eye(4), 0.0)
@@ -433,7 +431,7 @@ class StereoVO:
         from_kf = self.config.track_from == "keyframe" and kf.image is not None and kf.pts_kf is not None
         if from_kf:
             assert kf.image is not None and kf.pts_kf is not None
-            pts_curr, good = self._track_predicted(kf, left, win)
+            pts_curr, good = self._track_predicted(kf, left, win, dt)
         else:
             pts_curr, good = self._track(prev_left, left, self._pts_prev, window=win)
         times["track"] = (time.perf_counter() - ts) * 1e3
@@ -555,8 +553,11 @@ class StereoVO:
             return self._T_last
         return se3.exp_se3(ratio * se3.log_se3(self._T_last))
 
-    def _track_predicted(self, kf: _Keyframe, img1: Image, window: int) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
-        """The keyframe's features tracked into ``img1`` from the keyframe's image (``track_from='keyframe'``).
+    def _track_predicted(
+        self, kf: _Keyframe, img1: Image, window: int, dt: float
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+        """The keyframe's features tracked into ``img1``, ``dt`` seconds after the previous frame, from
+        the keyframe's image (``track_from='keyframe'``).
 
         With ``klt_predicted_levels`` set and a last step to predict from, the initial guess is each
         feature's position in the previous frame moved by the motion that step predicts (constant
@@ -565,12 +566,12 @@ class StereoVO:
         tracked again the old way, from their previous positions with ``klt_levels``."""
         assert kf.image is not None and kf.pts_kf is not None
         c, prev = self.config, self._pts_prev
-        if c.klt_predicted_levels is None or self._T_predicted is None or len(prev) == 0:
+        T_pred = self._predict(dt) if c.klt_predicted_levels is not None and len(prev) else None
+        if T_pred is None:
             return self._track(kf.image, img1, kf.pts_kf, prev, window)
-        T_kf_pred = self._T_kf_prev @ self._T_predicted
         cam = self.camera.left
-        p_prev = se3.transform_points(se3.inv(self._T_kf_prev), kf.points_kf)
-        p_pred = se3.transform_points(se3.inv(T_kf_pred), kf.points_kf)
+        p_prev = se3.transform_points(se3.inv(self._T_kf_prev), kf.points_kf)  # the points in the previous camera
+        p_pred = se3.transform_points(se3.inv(T_pred), p_prev)  # ... and where they will be
         ok = ((p_prev[:, 2] > 1e-3) & (p_pred[:, 2] > 1e-3))[:, None]
         flow = cam.project(np.where(ok, p_pred, 1.0)) - cam.project(np.where(ok, p_prev, 1.0))
         guess = (prev + np.where(ok, flow, 0.0)).astype(np.float32)  # the point's own depth error cancels
@@ -842,14 +843,13 @@ class StereoVO:
         It is the same for ``T_prev_curr`` (a fixed left factor). Point depth noise is not included.
         """
         x, y, z = points_curr[:, 0], points_curr[:, 1], points_curr[:, 2]
-        fx, fy = self._fx, self._fy
-        xz, yz, iz = x / z, y / z, 1.0 / z
-        # J_proj @ [[p]x, -I] written out: rows u (first N) and v, columns w then v.
-        J = np.empty((2, len(points_curr), 6))
-        J[0] = np.column_stack([fx * xz * yz, -fx * (1.0 + xz * xz), fx * yz, -fx * iz, np.zeros_like(z), fx * xz * iz])
-        J[1] = np.column_stack([fy * (1.0 + yz * yz), -fy * xz * yz, -fy * xz, np.zeros_like(z), -fy * iz, fy * yz * iz])
-        J2 = J.reshape(-1, 6)
-        JtJ = J2.T @ J2
+        n = len(points_curr)
+        J_proj = self._projection_jacobian(points_curr)
+        skew = np.zeros((n, 3, 3))
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -z, y, -x
+        skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = z, -y, x
+        J = np.concatenate([J_proj @ skew, -J_proj], axis=2).reshape(-1, 6)  # (2N,6); batched matmul, not einsum
+        JtJ = J.T @ J
         cov = self.config.sigma_px**2 * np.linalg.pinv(JtJ)
         return np.asarray(0.5 * (cov + cov.T), dtype=np.float64)
 
